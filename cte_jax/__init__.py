@@ -1,0 +1,46 @@
+"""cte_jax: differentiable, batched pulmonary hemodynamics in JAX.
+
+A JAX implementation of the multiscale CTEPH model of Colebank et al. (2021),
+"A multiscale model of vascular function in chronic thromboembolic pulmonary
+hypertension", Am. J. Physiol. Heart Circ. Physiol. 321: H318–H338.
+
+Importing cte_jax enables float64 in JAX (`jax_enable_x64`): the physics is run
+in double precision.
+"""
+
+from __future__ import annotations
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from . import units, wall  # noqa: E402
+from .conventions import (  # noqa: E402
+    COLEBANK2021,
+    CONSISTENT,
+    CONVENTIONS,
+    Convention,
+    get_convention,
+)
+from .inflow import Inflow, InflowError  # noqa: E402
+from .network import Network, NetworkError, Topology  # noqa: E402
+from .wall import StiffnessLaw  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "COLEBANK2021",
+    "CONSISTENT",
+    "CONVENTIONS",
+    "Convention",
+    "Inflow",
+    "InflowError",
+    "Network",
+    "NetworkError",
+    "StiffnessLaw",
+    "Topology",
+    "__version__",
+    "get_convention",
+    "units",
+    "wall",
+]

@@ -1,0 +1,92 @@
+"""Model conventions: the physically consistent default and the reference's choices.
+
+The authors' reference solver (Colebank et al. 2021, DESIGN.md §4–5) departs from
+the paper's printed equations in several places. Rather than scattering special
+cases through the code, every such choice is a field of one frozen
+[`Convention`][cte_jax.Convention] object that is passed explicitly to the
+functions that depend on it. Conventions are static (hashable) configuration:
+they select code paths at trace time and are never differentiated.
+
+Two instances are provided:
+
+- [`CONSISTENT`][cte_jax.CONSISTENT] (the default): harmonics of the physical
+  period, the terminal impedance at every frequency, no print offset.
+- [`COLEBANK2021`][cte_jax.COLEBANK2021]: reproduces the reference solver's outputs
+  (files in `../shared/reference/`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+
+@dataclasses.dataclass(frozen=True)
+class Convention:
+    """A complete, explicit set of modelling conventions.
+
+    Attributes:
+        name: Short identifier (used by the CLI's `--convention`).
+        harmonic_time_scale: Harmonic j of the period T is evaluated at
+            ω_j = 2πj / (harmonic_time_scale · T). The reference evaluates its tree at
+            the period of its scaled time (8.5 s for T = 0.85 s), i.e. a factor 10
+            (DESIGN.md §4 item 4); physically it is 1.
+        leaf_impedance: What terminates a structured tree. `"zterm"`: Z_trm at every
+            frequency (paper appendix, "Z(L, 0) = Z_trm" extended to all ω, i.e. a
+            purely resistive capillary bed). `"zterm_dc_only"`: Z_trm at ω = 0 and
+            `leaf_impedance_ac` at ω ≠ 0 (the reference, DESIGN.md §4 item 3).
+        leaf_impedance_ac: Leaf impedance at ω ≠ 0 for `"zterm_dc_only"`
+            (g cm⁻⁴ s⁻¹).
+        length_law: Segment length of the structured tree. `"qureshi2014"`:
+            l = 1.79 r^0.47 for r ≥ 0.005 cm, l = 15.75 r^1.10 otherwise, used as the
+            length in cm (what the reference does, DESIGN.md §4 item 1, and the only
+            dimensionally sensible reading of eq. 2). `"paper_eq2"`: eq. 2 and eq. 1 as
+            printed (l_rr = 15.75 r^1.10 for r ≥ 0.005, 1.79 r^0.47 otherwise, L = l_rr·r).
+        pressure_offset_mmhg: Constant added to reported pressures (the reference
+            prints p + p0 with p0 = 2.22605 mmHg, DESIGN.md §4 item 6).
+    """
+
+    name: str = "consistent"
+    harmonic_time_scale: float = 1.0
+    leaf_impedance: Literal["zterm", "zterm_dc_only"] = "zterm"
+    leaf_impedance_ac: float = 0.01
+    length_law: Literal["qureshi2014", "paper_eq2"] = "qureshi2014"
+    pressure_offset_mmhg: float = 0.0
+
+    def replace(self, **changes) -> Convention:
+        """Return a copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+
+CONSISTENT = Convention()
+"""Physically consistent default convention."""
+
+COLEBANK2021 = Convention(
+    name="colebank2021",
+    harmonic_time_scale=10.0,
+    leaf_impedance="zterm_dc_only",
+    leaf_impedance_ac=0.01,
+    length_law="qureshi2014",
+    pressure_offset_mmhg=2.22605,
+)
+"""Convention of the authors' reference solver (reproduces `../shared/reference/`)."""
+
+CONVENTIONS: dict[str, Convention] = {c.name: c for c in (CONSISTENT, COLEBANK2021)}
+"""Registered conventions by name."""
+
+
+def get_convention(name_or_convention: str | Convention) -> Convention:
+    """Look up a convention by name (or pass one through).
+
+    Raises:
+        ValueError: if the name is unknown.
+    """
+    if isinstance(name_or_convention, Convention):
+        return name_or_convention
+    try:
+        return CONVENTIONS[name_or_convention]
+    except KeyError:
+        known = ", ".join(sorted(CONVENTIONS))
+        raise ValueError(
+            f"unknown convention {name_or_convention!r}; choose one of: {known}"
+        ) from None

@@ -1,0 +1,39 @@
+"""Shared fixtures: locate the third-party data in ../shared (never copied here)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+import cte_jax  # noqa: F401  (enables float64 before any test builds arrays)
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+COLEBANK = SHARED / "data" / "colebank2021"
+BOILEAU = SHARED / "data" / "boileau2015"
+REFERENCE = SHARED / "reference"
+
+
+def require(path: Path) -> Path:
+    """Skip the test (with the reason) when third-party data is not present."""
+    if not path.exists():
+        pytest.skip(f"third-party data not available: {path} (see README, 'Data')")
+    return path
+
+
+@pytest.fixture
+def colebank_dir() -> Path:
+    """The Colebank 2021 data set directory (skips when absent)."""
+    return require(COLEBANK)
+
+
+@pytest.fixture
+def boileau_dir() -> Path:
+    """The Boileau 2015 benchmark directory (skips when absent)."""
+    return require(BOILEAU)
+
+
+@pytest.fixture
+def reference_dir() -> Path:
+    """The reference solver outputs directory (skips when absent)."""
+    return require(REFERENCE)
