@@ -42,6 +42,13 @@ class Convention:
             length in cm (what the reference does, DESIGN.md §4 item 1, and the only
             dimensionally sensible reading of eq. 2). `"paper_eq2"`: eq. 2 and eq. 1 as
             printed (l_rr = 15.75 r^1.10 for r ≥ 0.005, 1.79 r^0.47 otherwise, L = l_rr·r).
+        viscosity_law: Apparent blood viscosity of a structured-tree segment.
+            `"pries1992"`: the in-vitro law of Pries et al. (1992) with diameter D in µm,
+            η₀.₄₅ = 3.2 + 6e^{−0.085D} − 2.44e^{−0.06 D^0.645}, the full hematocrit term and
+            μ* = μ_la·μ_rel/3.2, so that μ* → μ_la in large vessels (what the reference
+            does, DESIGN.md §4 item 2, and physically sensible). `"paper_eq21"`: eqs. 21–22
+            as printed (r in µm, μ* = μ_la[1 + (μ₀.₄₅ − 1)𝒟]𝒟 without the 1/3.2, which
+            tends to 3.2·μ_la in large vessels).
         pressure_offset_mmhg: Constant added to reported pressures (the reference
             prints p + p0 with p0 = 2.22605 mmHg, DESIGN.md §4 item 6).
     """
@@ -51,6 +58,7 @@ class Convention:
     leaf_impedance: Literal["zterm", "zterm_dc_only"] = "zterm"
     leaf_impedance_ac: float = 0.01
     length_law: Literal["qureshi2014", "paper_eq2"] = "qureshi2014"
+    viscosity_law: Literal["pries1992", "paper_eq21"] = "pries1992"
     pressure_offset_mmhg: float = 0.0
 
     def replace(self, **changes) -> Convention:
@@ -67,6 +75,7 @@ COLEBANK2021 = Convention(
     leaf_impedance="zterm_dc_only",
     leaf_impedance_ac=0.01,
     length_law="qureshi2014",
+    viscosity_law="pries1992",
     pressure_offset_mmhg=2.22605,
 )
 """Convention of the authors' reference solver (reproduces `../shared/reference/`)."""

@@ -16,6 +16,7 @@ file and line of the problem; network inconsistencies raise
 """
 
 from ._errors import ReaderError
+from .dispatch import read_network
 from .colebank_csv import attach_centerlines, read_centerlines, read_lung_points
 from .openbf import OpenBFCase, OpenBFVessel, read_openbf
 from .reference_text import (
@@ -41,6 +42,7 @@ __all__ = [
     "attach_centerlines",
     "read_centerlines",
     "read_lung_points",
+    "read_network",
     "read_openbf",
     "read_reference_inputs",
     "read_reference_network",

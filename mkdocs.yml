@@ -1,0 +1,38 @@
+site_name: cte_jax
+site_description: Differentiable, batched pulmonary hemodynamics in JAX (Colebank et al. 2021)
+repo_name: cte_jax
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+markdown_extensions:
+  - admonition
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.superfences
+  - tables
+extra_javascript:
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            members_order: source
+            show_signature_annotations: true
+            separate_signature: true
+nav:
+  - Home: index.md
+  - Network and topology: network.md
+  - Readers and writers: readers.md
+  - Wall law: wall.md
+  - Conventions: conventions.md
+  - Command line: cli.md
