@@ -33,6 +33,7 @@ nav:
   - Home: index.md
   - Network and topology: network.md
   - Readers and writers: readers.md
+  - Inflow: inflow.md
   - Wall law: wall.md
   - Conventions: conventions.md
   - Command line: cli.md

@@ -52,8 +52,12 @@ def test_linear_compliance():
 
 def test_jit_vmap_grad():
     r = jnp.linspace(0.05, 1.3, 5)
-    f = lambda k3: jnp.sum(wall.wave_speed(1.1 * jnp.pi * r**2, jnp.pi * r**2,
-                                           wall.stiffness(r, 2.5e6, -15.0, k3)))  # noqa: E731
+
+    def f(k3):
+        return jnp.sum(
+            wall.wave_speed(1.1 * jnp.pi * r**2, jnp.pi * r**2, wall.stiffness(r, 2.5e6, -15.0, k3))
+        )  # noqa: E731
+
     assert float(jax.jit(f)(6.4e4)) == pytest.approx(float(f(6.4e4)), rel=1e-14)
     g = jax.grad(f)(6.4e4)
     h = 1.0
