@@ -32,8 +32,12 @@ plugins:
 nav:
   - Home: index.md
   - Network and topology: network.md
+  - Default case: default_case.md
   - Readers and writers: readers.md
   - Inflow: inflow.md
   - Wall law: wall.md
+  - Structured tree: tree.md
+  - Lesion models: lesions.md
+  - Scenarios: scenarios.md
   - Conventions: conventions.md
   - Command line: cli.md

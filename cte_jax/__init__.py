@@ -14,7 +14,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import units, wall  # noqa: E402
+from . import default_case, lesions, scenarios, tree, units, wall  # noqa: E402
 from .conventions import (  # noqa: E402
     COLEBANK2021,
     CONSISTENT,
@@ -22,8 +22,10 @@ from .conventions import (  # noqa: E402
     Convention,
     get_convention,
 )
-from .inflow import Inflow, InflowError  # noqa: E402
+from .default_case import default_lungs, default_network  # noqa: E402
+from .inflow import Inflow, InflowError, parametric_inflow, read_inflow  # noqa: E402
 from .network import Network, NetworkError, Topology  # noqa: E402
+from .tree import StructuredTree, admittance_kernel, root_impedance  # noqa: E402
 from .wall import StiffnessLaw  # noqa: E402
 
 __version__ = "0.1.0"
@@ -38,9 +40,20 @@ __all__ = [
     "Network",
     "NetworkError",
     "StiffnessLaw",
+    "StructuredTree",
     "Topology",
     "__version__",
+    "admittance_kernel",
+    "default_case",
+    "default_lungs",
+    "default_network",
     "get_convention",
+    "lesions",
+    "parametric_inflow",
+    "read_inflow",
+    "root_impedance",
+    "scenarios",
+    "tree",
     "units",
     "wall",
 ]

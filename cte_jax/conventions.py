@@ -51,6 +51,27 @@ class Convention:
             tends to 3.2·μ_la in large vessels).
         pressure_offset_mmhg: Constant added to reported pressures (the reference
             prints p + p0 with p0 = 2.22605 mmHg, DESIGN.md §4 item 6).
+        grid_length: Simulated length of a vessel with N = max(1, floor(L/h)) grid
+            intervals. `"exact"`: the spacing is h_v = L/N so the simulated vessel has
+            its full length L (and L is differentiable). `"truncated"`: the spacing is
+            the nominal h = 1/points_per_cm and the simulated length is N·h, a little
+            short of L (the reference solver, DESIGN.md §3).
+        convolution_warmup: For convolution (structured-tree) outlets: if True, the
+            history part Σ_{m≥1} y_m p^{n+1−m} of the outlet convolution is switched on
+            only after the first period, the outlet being purely resistive (y0) before
+            (the reference, DESIGN.md §4 item 5). If False the full convolution runs
+            from t = 0 with zero pressure history.
+        wia_definition: Wave intensity analysis (eqs. 24–27, DESIGN.md §7). `"eq27"`: the
+            wave speed of the vessel's wall law (eq. 7) at interval mid-points and
+            R = Σ backward / Σ forward compression wavefronts (eq. 27 as its text
+            reads). `"reference_script"`: the authors' WIA script, c = √(0.5 (Eh/r0)
+            √(A/A0)) and R = Σ P⁻ / Σ P⁺ of the cumulative waves over the samples
+            with δp⁺ > 0 (DESIGN.md §7: 11 of the 15 Table 4 values). See
+            [`cte_jax.analysis.wia`][cte_jax.analysis.wia].
+        wia_differencing: Increments δx over the last period. `"periodic"`: consecutive
+            samples with wrap-around from the last sample to the first (n increments).
+            `"open"`: the n − 1 increments of the samples as given (the script's MATLAB
+            `diff`).
     """
 
     name: str = "consistent"
@@ -60,6 +81,10 @@ class Convention:
     length_law: Literal["qureshi2014", "paper_eq2"] = "qureshi2014"
     viscosity_law: Literal["pries1992", "paper_eq21"] = "pries1992"
     pressure_offset_mmhg: float = 0.0
+    grid_length: Literal["exact", "truncated"] = "exact"
+    convolution_warmup: bool = False
+    wia_definition: Literal["eq27", "reference_script"] = "eq27"
+    wia_differencing: Literal["periodic", "open"] = "periodic"
 
     def replace(self, **changes) -> Convention:
         """Return a copy with some fields changed."""
@@ -77,6 +102,10 @@ COLEBANK2021 = Convention(
     length_law="qureshi2014",
     viscosity_law="pries1992",
     pressure_offset_mmhg=2.22605,
+    grid_length="truncated",
+    convolution_warmup=True,
+    wia_definition="reference_script",
+    wia_differencing="open",
 )
 """Convention of the authors' reference solver (reproduces `../shared/reference/`)."""
 

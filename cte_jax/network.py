@@ -297,7 +297,8 @@ class Network(eqx.Module):
                 connectivity when present.
             labels: Vessel identifiers for messages (default: the indices).
             points_per_cm: Grid resolution 1/h (cm⁻¹).
-            proximal, distal: Optional 3D end points (cm), shape [V, 3].
+            proximal: Optional 3D inlet points (cm), shape [V, 3].
+            distal: Optional 3D outlet points (cm), shape [V, 3].
             centerlines: Optional per-vessel polylines (cm), each [n_i, 3].
 
         Raises:
