@@ -39,5 +39,6 @@ nav:
   - Structured tree: tree.md
   - Lesion models: lesions.md
   - Scenarios: scenarios.md
+  - Analysis: analysis.md
   - Conventions: conventions.md
   - Command line: cli.md

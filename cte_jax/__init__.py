@@ -14,7 +14,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import default_case, lesions, scenarios, tree, units, wall  # noqa: E402
+from . import analysis, default_case, export, lesions, scenarios, tree, units, wall  # noqa: E402
 from .conventions import (  # noqa: E402
     COLEBANK2021,
     CONSISTENT,
@@ -31,6 +31,7 @@ from .wall import StiffnessLaw  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
+    "analysis",
     "COLEBANK2021",
     "CONSISTENT",
     "CONVENTIONS",
@@ -47,6 +48,7 @@ __all__ = [
     "default_case",
     "default_lungs",
     "default_network",
+    "export",
     "get_convention",
     "lesions",
     "parametric_inflow",

@@ -16,8 +16,8 @@ file and line of the problem; network inconsistencies raise
 """
 
 from ._errors import ReaderError
-from .dispatch import read_network
 from .colebank_csv import attach_centerlines, read_centerlines, read_lung_points
+from .dispatch import read_network
 from .openbf import OpenBFCase, OpenBFVessel, read_openbf
 from .reference_text import (
     PARAMETER_NAMES,
