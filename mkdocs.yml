@@ -24,6 +24,9 @@ plugins:
         python:
           options:
             docstring_style: google
+            docstring_options:
+              warn_unknown_params: false
+              warn_missing_types: false
             show_source: false
             show_root_heading: true
             members_order: source
@@ -37,8 +40,10 @@ nav:
   - Inflow: inflow.md
   - Wall law: wall.md
   - Structured tree: tree.md
+  - Solver: solver.md
   - Lesion models: lesions.md
   - Scenarios: scenarios.md
   - Analysis: analysis.md
+  - Virtual BPA: bpa.md
   - Conventions: conventions.md
   - Command line: cli.md

@@ -14,7 +14,19 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import analysis, default_case, export, lesions, scenarios, tree, units, wall  # noqa: E402
+from . import (  # noqa: E402
+    analysis,
+    default_case,
+    export,
+    junctions,
+    lesions,
+    outlets,
+    scenarios,
+    treatment,
+    tree,
+    units,
+    wall,
+)
 from .conventions import (  # noqa: E402
     COLEBANK2021,
     CONSISTENT,
@@ -24,38 +36,58 @@ from .conventions import (  # noqa: E402
 )
 from .default_case import default_lungs, default_network  # noqa: E402
 from .inflow import Inflow, InflowError, parametric_inflow, read_inflow  # noqa: E402
+from .model import Model, reference_model, tree_outlet  # noqa: E402
 from .network import Network, NetworkError, Topology  # noqa: E402
+from .outlets import Outlet, Resistance, TreeConvolution, TreePoles, Windkessel  # noqa: E402
+from .solver import Solution, SolverSettings, Stats, Status, check_model, simulate  # noqa: E402
 from .tree import StructuredTree, admittance_kernel, root_impedance  # noqa: E402
 from .wall import StiffnessLaw  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "analysis",
     "COLEBANK2021",
     "CONSISTENT",
     "CONVENTIONS",
     "Convention",
     "Inflow",
     "InflowError",
+    "Model",
     "Network",
     "NetworkError",
+    "Outlet",
+    "Resistance",
+    "Solution",
+    "SolverSettings",
+    "Stats",
+    "Status",
     "StiffnessLaw",
     "StructuredTree",
     "Topology",
+    "TreeConvolution",
+    "TreePoles",
+    "Windkessel",
     "__version__",
     "admittance_kernel",
+    "analysis",
+    "check_model",
     "default_case",
     "default_lungs",
     "default_network",
     "export",
     "get_convention",
+    "junctions",
     "lesions",
+    "outlets",
     "parametric_inflow",
     "read_inflow",
+    "reference_model",
     "root_impedance",
     "scenarios",
+    "simulate",
+    "treatment",
     "tree",
+    "tree_outlet",
     "units",
     "wall",
 ]

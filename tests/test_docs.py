@@ -11,6 +11,7 @@ import pytest
 import cte_jax
 import cte_jax.analysis
 import cte_jax.io
+import cte_jax.treatment
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
@@ -22,7 +23,7 @@ def directives() -> set[str]:
     return out
 
 
-@pytest.mark.parametrize("module", [cte_jax, cte_jax.io, cte_jax.analysis], ids=lambda m: m.__name__)
+@pytest.mark.parametrize("module", [cte_jax, cte_jax.io, cte_jax.analysis, cte_jax.treatment], ids=lambda m: m.__name__)
 def test_public_symbols_documented(module):
     documented = directives()
     missing = []

@@ -1,0 +1,207 @@
+"""`cte-jax simulate`: run the network to periodic steady state and write the results."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..conventions import CONVENTIONS
+from ._common import CommandError, atomic_output_dir, print_json, write_json
+
+NAME = "simulate"
+HELP = "simulate a network to periodic steady state (Lax–Wendroff, structured-tree outlets)"
+EXAMPLE = "cte-jax simulate --network ../shared/data/colebank2021/inputs/normotensive " \
+    "--inflow ../shared/data/colebank2021/inputs/QIN.dat --convention colebank2021 --out run/"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Register the command's options."""
+    p.add_argument(
+        "--network", metavar="DIR|FILE.yaml",
+        help="reference case directory or openBF YAML (default: the built-in network)",
+    )
+    p.add_argument(
+        "--inflow", metavar="FILE",
+        help="inflow: two columns t [s], q [ml/s], or one column over one period "
+        "(default: the case's own / the built-in parametric inflow)",
+    )
+    p.add_argument("--convention", choices=sorted(CONVENTIONS), default=None,
+                   help="model convention (default: colebank2021 for a reference "
+                   "directory, consistent otherwise)")
+    p.add_argument("--outlet", choices=("exact", "fast"), default="exact",
+                   help="structured-tree outlet: exact (block-FFT one-period convolution) "
+                   "or fast (pole–residue; not available yet)")
+    p.add_argument("--dt", type=float, default=None,
+                   help="time step (s); default T/16384 (the reference)")
+    p.add_argument("--max-periods", type=int, default=20, help="cap of the convergence loop")
+    p.add_argument("--out", metavar="DIR",
+                   help="write summary.json, waveforms.npz, terminals.csv, pressure_flow.png")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+
+
+def _inflow(args, default):
+    from ..inflow import read_inflow
+
+    if args.inflow is None:
+        return default
+    return read_inflow(args.inflow, period=None if default is None else default.period)
+
+
+def _build(args):
+    from ..default_case import default_case
+    from ..model import Model, reference_model, tree_outlet
+    from ..outlets import Windkessel
+
+    steps = 16384
+    if args.network is None:
+        case = default_case()
+        inflow = _inflow(args, case.inflow)
+        steps = _steps(args, inflow.period)
+        conv = args.convention or "consistent"
+        out = tree_outlet(
+            case.network, inflow=inflow, steps_per_period=steps, k_sa=tuple(case.k_small),
+            z_trm=case.z_terminal, alpha=case.alpha, beta=case.beta, r_min=case.r_min,
+            convention=conv,
+        )
+        from ..wall import StiffnessLaw
+
+        model = Model.build(case.network, outlet=out, inflow=inflow,
+                            stiffness=StiffnessLaw(*case.k_large), convention=conv)
+        return model, steps
+    path = Path(args.network)
+    if path.is_dir():
+        if args.inflow is None:
+            raise CommandError("--inflow is required with a reference case directory "
+                               "(e.g. inputs/QIN.dat)")
+        inflow = _inflow(args, None)
+        steps = _steps(args, inflow.period)
+        return reference_model(path, inflow, steps_per_period=steps,
+                               convention=args.convention or "colebank2021"), steps
+    if path.suffix.lower() in (".yaml", ".yml"):
+        import jax.numpy as jnp
+
+        from ..io.openbf import read_openbf
+
+        case = read_openbf(path)
+        inflow = _inflow(args, case.inflow)
+        steps = _steps(args, inflow.period)
+        wk = [case.windkessel[t] for t in case.network.terminals]
+        out = Windkessel(r1=jnp.asarray([w[0] for w in wk]), r2=jnp.asarray([w[1] for w in wk]),
+                         compliance=jnp.asarray([w[2] for w in wk]))
+        model = Model.build(case.network, outlet=out, inflow=inflow, ehr=case.ehr,
+                            rho=case.rho, mu=case.mu, gamma_profile=case.gamma_profile,
+                            convention=args.convention or "consistent")
+        return model, steps
+    raise CommandError(f"{path}: give a reference case directory or an openBF .yaml file")
+
+
+def _steps(args, period: float) -> int:
+    if args.dt is None:
+        return 16384
+    if not args.dt > 0:
+        raise CommandError(f"--dt must be positive, got {args.dt}")
+    steps = int(round(period / args.dt))
+    if steps % 1024:
+        steps = max(1024, int(round(steps / 1024)) * 1024)
+        print(f"cte-jax simulate: dt rounded to T/{steps} = {period / steps:.4e} s "
+              "(a multiple of 1024 steps per period)", file=sys.stderr)
+    return steps
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute the command."""
+    import jax
+
+    from ..solver import SolverSettings, Status, simulate
+    from ..units import MMHG
+
+    if args.outlet == "fast":
+        raise CommandError("the fast (pole–residue) outlet is not implemented yet; "
+                           "use --outlet exact")
+    model, steps = _build(args)
+    bar = None
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.max_periods + 1, unit="period", file=sys.stderr)
+
+    def progress(k, sse):
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(sse=f"{sse:.2e}")
+
+    settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
+                              progress=progress)
+    fn = jax.jit(lambda m: simulate(m, settings=settings))
+    t0 = time.perf_counter()
+    compiled = fn.lower(model).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(compiled(model))
+    t_run = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    topo = model.network.topology
+    root = topo.root
+    d = topo.daughters[root]
+    p = np.asarray(sol.p_mmhg())
+    q = np.asarray(sol.q)
+    a = np.asarray(sol.area)
+    qm = q.mean(axis=0)
+    summary = {
+        "mpa_mean_mmHg": float(p[:, 1, root].mean()),
+        "mpa_systolic_mmHg": float(p[:, 1, root].max()),
+        "mpa_diastolic_mmHg": float(p[:, 1, root].min()),
+        "flow_fraction_lpa": float(qm[1, d[0]] / qm[1, root]) if d else None,
+        "flow_fraction_rpa": float(qm[1, d[1]] / qm[1, root]) if len(d) > 1 else None,
+        "cardiac_output_ml_s": float(np.mean(np.asarray(model.inflow.samples))),
+        "periods": int(sol.periods),
+        "converged": bool(sol.converged),
+        "status": Status(int(sol.status)).name.lower(),
+        "compile_time_s": t_compile,
+        "run_time_s": t_run,
+        "steps_per_period": steps,
+        "convention": model.convention.name,
+        "n_vessels": topo.n_vessels,
+    }
+    with atomic_output_dir(args.out) as out:
+        if out is not None:
+            write_json(out / "summary.json", summary)
+            np.savez(out / "waveforms.npz", t_s=np.asarray(sol.t), p_mmHg=p, q_ml_s=q, A_cm2=a)
+            rows = ["vessel_id,mean_flow_ml_s,mean_p_mmHg,min_p_mmHg,max_p_mmHg"]
+            for t in topo.terminals:
+                rows.append(f"{topo.labels[t]},{qm[2, t]:.8g},{p[:, 2, t].mean():.8g},"
+                            f"{p[:, 2, t].min():.8g},{p[:, 2, t].max():.8g}")
+            (out / "terminals.csv").write_text("\n".join(rows) + "\n")
+            _figure(out / "pressure_flow.png", np.asarray(sol.t), p, q, [root, *d[:2]])
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"MPA {summary['mpa_systolic_mmHg']:.2f}/{summary['mpa_diastolic_mmHg']:.2f} "
+              f"({summary['mpa_mean_mmHg']:.2f}) mmHg, {summary['periods']} periods, "
+              f"status {summary['status']}, run {t_run:.1f} s (+{t_compile:.1f} s compile)")
+    del MMHG
+    return 0 if int(sol.status) == 0 else 1
+
+
+def _figure(path, t, p, q, vessels):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    for v, name in zip(vessels, ("MPA", "LPA", "RPA"), strict=False):
+        ax[0].plot(t - t[0], p[:, 1, v], label=name)
+        ax[1].plot(t - t[0], q[:, 1, v], label=name)
+    ax[0].set_ylabel("pressure (mmHg)")
+    ax[1].set_ylabel("flow (ml/s)")
+    ax[1].set_xlabel("time in period (s)")
+    ax[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,260 @@
+r"""The simulation model: network + wall + friction + outlets + inflow (DESIGN.md §1).
+
+A [`Model`][cte_jax.Model] is an `eqx.Module` pytree. Its array leaves (lengths,
+radii, per-vessel stiffness Eh/r0, friction coefficients, outlet parameters,
+inflow samples, the pressure p0 at A = A0) are differentiable and vmappable; the
+topology, grid sizes, density and the convention are static.
+
+Momentum source (friction) per vessel, eq. 6 generalised:
+
+$$ S(q, A) = -\bigl(f_v + f_b\sqrt{A}\bigr)\,\frac{q}{A} $$
+
+- boundary-layer friction of the paper and the reference, −2πνR q/(δA) with
+  R = √(A/π), δ = √(νT/2π): f_v = 0, f_b = 2√π ν/δ;
+- velocity-profile friction of the Boileau et al. (2015) benchmark,
+  −2(γ+2)πν q/A: f_v = 2(γ+2)πν, f_b = 0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from .conventions import CONSISTENT, Convention, get_convention
+from .inflow import Inflow
+from .network import Network
+from .outlets import Outlet
+from .units import MU_BLOOD, RHO_BLOOD
+from .wall import StiffnessLaw
+
+
+def boundary_layer_friction(
+    n_vessels: int, *, mu: float = MU_BLOOD, rho: float = RHO_BLOOD, period: float
+) -> tuple[Array, Array]:
+    """(f_v, f_b) of the boundary-layer friction −2πνR q/(δA), δ = √(νT/2π) (eq. 6).
+
+    Returns:
+        Two [V] arrays: f_v = 0 and f_b = 2√π ν/δ (cm/s^½ … units cm^2/s per cm).
+    """
+    nu = mu / rho
+    delta = np.sqrt(nu * period / (2.0 * np.pi))
+    fb = 2.0 * np.sqrt(np.pi) * nu / delta
+    return jnp.zeros(n_vessels), jnp.full(n_vessels, fb)
+
+
+def profile_friction(
+    gamma: ArrayLike, *, mu: float, rho: float
+) -> tuple[Array, Array]:
+    """(f_v, f_b) of the velocity-profile friction −2(γ+2)πν q/A (Boileau et al. 2015).
+
+    Arguments:
+        gamma: Profile parameter γ per vessel (γ = 2: Poiseuille, 9: blunt).
+    """
+    g = jnp.asarray(gamma, dtype=float)
+    return 2.0 * (g + 2.0) * jnp.pi * (mu / rho), jnp.zeros_like(g)
+
+
+class Model(eqx.Module):
+    """Everything `simulate` needs besides the solver settings.
+
+    Attributes:
+        network: The vessel network (topology static, L and r0 leaves).
+        ehr: Wall stiffness Eh/r0 per vessel (dyn/cm²), shape [V] (eq. 8, k^la);
+            multiply entries to stiffen vessels (lesions ×10 etc.).
+        outlet: Outlet boundary condition of all terminal vessels
+            (`network.topology.terminals` order).
+        inflow: Prescribed flow at the inlet of the root vessel (ml/s).
+        friction_viscous: f_v per vessel (cm²/s), see the module docstring.
+        friction_boundary: f_b per vessel (cm/s), see the module docstring.
+        p0: Pressure at A = A0 (dyn/cm²), scalar; added to the elastic pressure in the
+            outlet laws and in reported pressures (0 in the reference).
+        rho: Blood density (g/cm³), static.
+        convention: Modelling conventions, static.
+    """
+
+    network: Network
+    ehr: Float[Array, " V"]
+    outlet: Outlet
+    inflow: Inflow
+    friction_viscous: Float[Array, " V"]
+    friction_boundary: Float[Array, " V"]
+    p0: Float[ArrayLike, ""] = 0.0
+    rho: float = eqx.field(static=True, default=RHO_BLOOD)
+    convention: Convention = eqx.field(static=True, default=CONSISTENT)
+
+    @classmethod
+    def build(
+        cls,
+        network: Network,
+        *,
+        outlet: Outlet,
+        inflow: Inflow,
+        stiffness: StiffnessLaw | None = None,
+        ehr: ArrayLike | None = None,
+        stiffness_factor: ArrayLike | None = None,
+        rho: float = RHO_BLOOD,
+        mu: float = MU_BLOOD,
+        gamma_profile: ArrayLike | None = None,
+        p0: ArrayLike = 0.0,
+        convention: str | Convention = CONSISTENT,
+    ) -> Model:
+        """Assemble a model (pure jnp: may be called inside `jit`/`grad`).
+
+        Arguments:
+            network: The network.
+            outlet: Outlet of all terminals.
+            inflow: Inlet flow.
+            stiffness: Large-artery law k^la (eq. 8); Eh/r0 = k1 e^{k2 r0} + k3.
+            ehr: Or Eh/r0 per vessel directly (dyn/cm²).
+            stiffness_factor: Optional multiplier of Eh/r0 per vessel (e.g. 10 for a
+                lesion vessel).
+            rho, mu: Blood density (g/cm³) and viscosity (poise).
+            gamma_profile: If given, velocity-profile friction with this γ per vessel
+                (Boileau); otherwise the boundary-layer friction of eq. 6 with δ from the
+                inflow period.
+            p0: Pressure at A = A0 (dyn/cm²).
+            convention: Convention (name or object).
+
+        Raises:
+            ValueError: if neither or both of `stiffness` and `ehr` are given.
+        """
+        if (stiffness is None) == (ehr is None):
+            raise ValueError("give exactly one of `stiffness` (a StiffnessLaw) or `ehr`")
+        if stiffness is not None:
+            e = stiffness(network.radius)
+        else:
+            e = jnp.broadcast_to(jnp.asarray(ehr, dtype=float), (network.n_vessels,))
+        if stiffness_factor is not None:
+            e = e * jnp.asarray(stiffness_factor)
+        if gamma_profile is None:
+            fv, fb = boundary_layer_friction(
+                network.n_vessels, mu=mu, rho=rho, period=inflow.period
+            )
+        else:
+            g = jnp.broadcast_to(jnp.asarray(gamma_profile, dtype=float), (network.n_vessels,))
+            fv, fb = profile_friction(g, mu=mu, rho=rho)
+        return cls(
+            network=network,
+            ehr=e,
+            outlet=outlet,
+            inflow=inflow,
+            friction_viscous=fv,
+            friction_boundary=fb,
+            p0=jnp.asarray(p0, dtype=float),
+            rho=float(rho),
+            convention=get_convention(convention),
+        )
+
+    @property
+    def n_vessels(self) -> int:
+        """Number of vessels V."""
+        return self.network.n_vessels
+
+    def grid_spacing(self) -> Float[Array, " V"]:
+        """Grid spacing h per vessel (cm): L/N (`grid_length="exact"`) or 1/points_per_cm."""
+        topo = self.network.topology
+        n = jnp.asarray(np.asarray(topo.n_intervals, dtype=float))
+        if self.convention.grid_length == "exact":
+            return self.network.length / n
+        return jnp.full(topo.n_vessels, 1.0 / topo.points_per_cm)
+
+    def simulated_length(self) -> Float[Array, " V"]:
+        """Length actually simulated, N·h (cm)."""
+        n = jnp.asarray(np.asarray(self.network.topology.n_intervals, dtype=float))
+        return n * self.grid_spacing()
+
+    def with_stiffness_factor(self, factor: ArrayLike, vessels: Sequence[int] | None = None) -> Model:
+        """Return a copy with Eh/r0 multiplied by `factor` (on `vessels`, or all)."""
+        f = jnp.asarray(factor, dtype=float)
+        if vessels is None:
+            e = self.ehr * f
+        else:
+            e = self.ehr.at[jnp.asarray(list(vessels))].multiply(f)
+        return eqx.tree_at(lambda m: m.ehr, self, e)
+
+
+def tree_outlet(
+    network: Network,
+    *,
+    inflow: Inflow,
+    steps_per_period: int,
+    k_sa: tuple[float, float, float] = (2.5e7, -15.0, 8.0e5),
+    z_trm: ArrayLike = 1.0e5,
+    alpha: float = 0.88,
+    beta: float = 0.68,
+    r_min: float = 0.00075,
+    convention: str | Convention = CONSISTENT,
+):
+    """Structured-tree outlets (exact convolution) for every terminal of `network`.
+
+    The admittance kernel y (one period sampled at dt = T/steps_per_period, see
+    [`cte_jax.tree.admittance_kernel`][cte_jax.tree.admittance_kernel]) is computed
+    for a tree rooted at each terminal's radius. Differentiable in k_sa, z_trm and the
+    radii (the tree depth is fixed from the concrete radii).
+
+    Returns:
+        A [`TreeConvolution`][cte_jax.outlets.TreeConvolution] outlet.
+    """
+    from .outlets import TreeConvolution
+    from .tree import StructuredTree, admittance_kernel, depth_bounds
+
+    conv = get_convention(convention)
+    term = jnp.asarray(network.terminals)
+    r_t = network.radius[term]
+    try:
+        r_max = float(np.max(np.asarray(r_t)))
+        depth = depth_bounds(r_max, alpha, beta, r_min)
+    except Exception:  # traced radii: the caller must give concrete ones
+        raise ValueError("tree_outlet needs concrete terminal radii for the tree depth") from None
+    shape = r_t.shape
+    k1, k2, k3 = (jnp.broadcast_to(jnp.asarray(k, dtype=float), shape) for k in k_sa)
+    tree = StructuredTree(
+        r_t, k1, k2, k3, jnp.broadcast_to(jnp.asarray(z_trm, dtype=float), shape),
+        alpha=alpha, beta=beta, r_min=r_min,
+    )
+    y = admittance_kernel(tree, steps_per_period, inflow.period, convention=conv, max_depth=depth)
+    return TreeConvolution(kernel=y, period=inflow.period, warmup=conv.convolution_warmup)
+
+
+def reference_model(
+    inputs,
+    inflow: Inflow,
+    *,
+    steps_per_period: int = 16384,
+    convention: str | Convention = "colebank2021",
+    outlet: Outlet | None = None,
+) -> Model:
+    """The reference solver's model from its input files (Colebank et al. 2021).
+
+    Arguments:
+        inputs: A [`ReferenceInputs`][cte_jax.io.ReferenceInputs] (from
+            `read_reference_inputs`) or its directory.
+        inflow: Inlet flow (e.g. `QIN.dat`).
+        steps_per_period: Solver steps per period (the tree kernel is sampled at it).
+        convention: Convention (default COLEBANK2021, reproducing `../shared/reference`).
+        outlet: Override the structured-tree outlet (e.g. a precomputed one).
+
+    Returns:
+        The [`Model`][cte_jax.Model]: k^la, k^sa, α, β, r_min and Z_trm from the
+        parameter file; boundary-layer friction; p0 = 0.
+    """
+    from .io.reference_text import read_reference_inputs
+
+    if not hasattr(inputs, "network"):
+        inputs = read_reference_inputs(inputs)
+    par = inputs.parameters
+    net = inputs.network
+    if outlet is None:
+        outlet = tree_outlet(
+            net, inflow=inflow, steps_per_period=steps_per_period,
+            k_sa=(par["fs1"], par["fs2"], par["fs3"]), z_trm=par["Z0"],
+            alpha=par["alpha"], beta=par["beta"], r_min=par["rm"], convention=convention,
+        )
+    return Model.build(
+        net, outlet=outlet, inflow=inflow,
+        stiffness=StiffnessLaw(par["f1"], par["f2"], par["f3"]), convention=convention,
+    )

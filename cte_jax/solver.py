@@ -1,0 +1,732 @@
+r"""Network solver: Richtmyer two-step Lax–Wendroff to periodic steady state.
+
+[`simulate`][cte_jax.simulate] is the one pure entry point (DESIGN.md §3–4): it
+takes a [`Model`][cte_jax.Model] and static [`SolverSettings`][cte_jax.SolverSettings]
+and returns a [`Solution`][cte_jax.Solution] pytree with the last period's
+waveforms, means, the number of periods, a convergence flag, a
+[`Status`][cte_jax.Status] code and statistics. It is jittable, vmappable and
+differentiable (reverse mode with `fixed_periods`).
+
+Scheme (eqs. 3–8) on all vessels at once in one packed array (the layout of
+`network.topology`): unknowns U = (A, q), flux R = (q, q²/A + B(A)) with
+B = (4/(9ρ))(Eh/r0)(A^{3/2}/√A0 − A0), source S = (0, −(f_v + f_b√A) q/A).
+
+- half step at i+½: U_h = (U_i + U_{i+1})/2 − (Δt/2h)(R_{i+1} − R_i) + (Δt/4)(S_i + S_{i+1});
+- full step at interior points: U^{n+1}_i = U_i − (Δt/h)(R_{h,i+½} − R_{h,i−½})
+  + (Δt/2)(S_{h,i+½} + S_{h,i−½}).
+
+Boundaries: prescribed inflow at the root inlet (ghost half-point flux chosen so
+that the two half-point flows average to the boundary flows); junctions by Newton
+([`cte_jax.junctions`][cte_jax.junctions]); outlets by the outgoing characteristic
+coupled to q^{n+1} = a p^{n+1} + b of the outlet (scalar Newton for A).
+
+Time: nested `lax.scan`: periods → checkpointed blocks → samples → steps. Without
+`fixed_periods` the periods run in a `lax.while_loop` with the reference's
+convergence test: after each period the sum over the samples of the squared change
+of the root-inlet pressure (mmHg²) is compared with `tol_mmhg2`; once below (or at
+`max_periods`) one more period is run and reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .junctions import solve_junctions
+from .model import Model
+from .network import Topology
+from .units import MMHG
+
+
+class Status(enum.IntEnum):
+    """Run-time outcome of a simulation (first failure wins; the state is frozen)."""
+
+    OK = 0
+    CFL_VIOLATED = 1
+    NON_FINITE = 2
+    NEGATIVE_AREA = 3
+    NEWTON_RESIDUAL = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverSettings:
+    """Static solver configuration (hashable; changing it recompiles).
+
+    Attributes:
+        steps_per_period: Time steps per period; dt = T/steps_per_period (reference
+            16384).
+        samples_per_period: Output samples per period (reference 1024); must divide
+            `steps_per_period`.
+        max_periods: Cap of the convergence loop (reference 20; one more period is run
+            after it).
+        fixed_periods: If set, run exactly this many periods with `lax.scan`
+            (reverse-mode differentiable); the convergence flag then reports the test
+            between the last two periods.
+        tol_mmhg2: Convergence threshold on Σ_samples (Δp_inlet)² (mmHg²).
+        junction_iters: Newton iterations per junction per step.
+        outlet_iters: Newton iterations per outlet per step.
+        newton_rtol: A junction/outlet residual above this (relative to the flow
+            scale max|q_in|) sets `Status.NEWTON_RESIDUAL`.
+        cfl_max: Largest admissible Courant number (|u| + c)Δt/h.
+        block_samples: Samples per checkpointed block (must divide
+            samples_per_period).
+        checkpoint: Checkpoint blocks and samples (two-level) so that reverse mode
+            stores only block and sample boundaries.
+        progress: Optional host callback `f(period, sse_mmhg2)` called after each
+            period (via `jax.debug.callback`; for progress bars, not under vmap).
+    """
+
+    steps_per_period: int = 16384
+    samples_per_period: int = 1024
+    max_periods: int = 20
+    fixed_periods: int | None = None
+    tol_mmhg2: float = 1e-3
+    junction_iters: int = 3
+    outlet_iters: int = 3
+    newton_rtol: float = 1e-8
+    cfl_max: float = 1.0
+    block_samples: int = 32
+    checkpoint: bool = True
+    progress: Callable[[int, float], None] | None = None
+
+    def __post_init__(self):
+        if self.steps_per_period < 2:
+            raise ValueError(f"steps_per_period must be ≥ 2, got {self.steps_per_period}")
+        if self.samples_per_period < 1 or self.steps_per_period % self.samples_per_period:
+            raise ValueError(
+                f"samples_per_period ({self.samples_per_period}) must divide "
+                f"steps_per_period ({self.steps_per_period})"
+            )
+        if self.samples_per_period % self.block_samples:
+            raise ValueError(
+                f"block_samples ({self.block_samples}) must divide samples_per_period "
+                f"({self.samples_per_period})"
+            )
+        if self.max_periods < 1:
+            raise ValueError("max_periods must be ≥ 1")
+        if self.fixed_periods is not None and self.fixed_periods < 1:
+            raise ValueError("fixed_periods must be ≥ 1")
+        if self.junction_iters < 1 or self.outlet_iters < 1:
+            raise ValueError("junction_iters and outlet_iters must be ≥ 1")
+
+    def replace(self, **changes) -> SolverSettings:
+        """Return a copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def steps_per_sample(self) -> int:
+        """Time steps between output samples."""
+        return self.steps_per_period // self.samples_per_period
+
+
+class Stats(eqx.Module):
+    """Run statistics (all arrays, so a batch carries one value per member).
+
+    Attributes:
+        max_junction_residual: Largest junction flow residual (ml/s) over the run.
+        max_outlet_residual: Largest outlet characteristic residual (relative to A0).
+        max_cfl: Largest Courant number (|u| + c)Δt/h seen.
+        last_sse_mmhg2: Convergence measure between the last two periods (mmHg²).
+        steps: Number of time steps taken.
+        failed_step: Step at which the status became non-OK (−1 if never).
+    """
+
+    max_junction_residual: Float[Array, ""]
+    max_outlet_residual: Float[Array, ""]
+    max_cfl: Float[Array, ""]
+    last_sse_mmhg2: Float[Array, ""]
+    steps: Int[Array, ""]
+    failed_step: Int[Array, ""]
+
+
+class Solution(eqx.Module):
+    """Result of [`simulate`][cte_jax.simulate] (cgs units).
+
+    Attributes:
+        t: Sample times of the reported (last) period (s), shape [S]; sample k is the
+            state after (k+1)·steps_per_sample steps of that period.
+        p: Pressure p0 + p_elastic (dyn/cm²), shape [S, 3, V]; axis 1 is (inlet,
+            midpoint = grid point N//2, outlet); without the convention's print offset.
+        q: Flow (ml/s), shape [S, 3, V].
+        area: Area (cm²), shape [S, 3, V].
+        p_mean, q_mean, area_mean: Means over the samples, shape [3, V].
+        periods: Periods simulated (including the reported one).
+        converged: The convergence test passed.
+        status: A [`Status`][cte_jax.Status] code (int).
+        stats: [`Stats`][cte_jax.Stats].
+        pressure_offset_mmhg: Print offset of the convention (static).
+    """
+
+    t: Float[Array, " S"]
+    p: Float[Array, "S 3 V"]
+    q: Float[Array, "S 3 V"]
+    area: Float[Array, "S 3 V"]
+    p_mean: Float[Array, "3 V"]
+    q_mean: Float[Array, "3 V"]
+    area_mean: Float[Array, "3 V"]
+    periods: Int[Array, ""]
+    converged: Array
+    status: Int[Array, ""]
+    stats: Stats
+    pressure_offset_mmhg: float = eqx.field(static=True, default=0.0)
+
+    def p_mmhg(self) -> Float[Array, "S 3 V"]:
+        """Reported pressure in mmHg, including the convention's print offset."""
+        return self.p / MMHG + self.pressure_offset_mmhg
+
+    def p_mean_mmhg(self) -> Float[Array, "3 V"]:
+        """Mean reported pressure in mmHg, including the print offset."""
+        return self.p_mean / MMHG + self.pressure_offset_mmhg
+
+    @property
+    def ok(self) -> Array:
+        """True where the status is `Status.OK`."""
+        return self.status == Status.OK
+
+
+# ----------------------------------------------------------------------------------
+# Static layout
+
+
+@dataclasses.dataclass(frozen=True)
+class _Group:
+    nodes: np.ndarray  # [J, B] packed node of each branch end
+    halves: np.ndarray  # [J, B] adjacent interior half-point index
+    vessels: np.ndarray  # [J, B]
+    sign: np.ndarray  # [B]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+    n_nodes: int
+    n_half: int
+    node_vessel: np.ndarray
+    half_left: np.ndarray
+    half_vessel: np.ndarray
+    interior: np.ndarray
+    interior_hr: np.ndarray
+    first: np.ndarray
+    last: np.ndarray
+    mid: np.ndarray
+    root: int
+    terminals: np.ndarray
+    groups: tuple[_Group, ...]
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(topo: Topology) -> _Layout:
+    n_int = np.asarray(topo.n_intervals, dtype=np.int64)
+    off = np.asarray(topo.offsets, dtype=np.int64)
+    first = off
+    last = off + n_int
+    nv = np.asarray(topo.node_vessel, dtype=np.int64)
+    n_nodes = topo.n_nodes
+    is_last = np.zeros(n_nodes, bool)
+    is_last[last] = True
+    is_first = np.zeros(n_nodes, bool)
+    is_first[first] = True
+    half_left = np.flatnonzero(~is_last)
+    # Half point of pair (i, i+1) has index i − vessel(i).
+    interior = np.flatnonzero(~is_last & ~is_first)
+    interior_hr = interior - nv[interior]
+    groups = []
+    for deg in (1, 2, 3):
+        js = topo.junctions_of_degree(deg)
+        if not js:
+            continue
+        nodes, halves, vessels = [], [], []
+        for parent, ds in js:
+            row_n = [last[parent]] + [first[d] for d in ds]
+            row_h = [last[parent] - 1 - parent] + [first[d] - d for d in ds]
+            nodes.append(row_n)
+            halves.append(row_h)
+            vessels.append([parent, *ds])
+        sign = np.array([1.0] + [-1.0] * deg)
+        groups.append(
+            _Group(np.asarray(nodes), np.asarray(halves), np.asarray(vessels), sign)
+        )
+    return _Layout(
+        n_nodes=n_nodes,
+        n_half=int(n_int.sum()),
+        node_vessel=nv,
+        half_left=half_left,
+        half_vessel=nv[half_left],
+        interior=interior,
+        interior_hr=interior_hr,
+        first=first,
+        last=last,
+        mid=first + n_int // 2,
+        root=topo.root,
+        terminals=np.asarray(topo.terminals, dtype=np.int64),
+        groups=tuple(groups),
+    )
+
+
+# ----------------------------------------------------------------------------------
+# Validity checks before tracing
+
+
+def _is_concrete(tree: Any) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def initial_wave_speed(model: Model) -> Float[Array, " V"]:
+    """Wave speed at rest c = √((2/3)(Eh/r0)/ρ) (cm/s) per vessel (A = A0, q = 0)."""
+    return jnp.sqrt((2.0 / 3.0) * model.ehr / model.rho)
+
+
+def check_model(model: Model, settings: SolverSettings) -> None:
+    """Pre-trace validity checks (run by `simulate` when the model is concrete).
+
+    Raises:
+        ValueError: naming the offending vessel or value, for: non-positive or
+            non-finite stiffness, an outlet not covering the terminals, a CFL number
+            above `settings.cfl_max` at rest with the given dt, an outlet period not
+            matching the inflow period, outlet parameter errors, a non-finite inflow.
+    """
+    topo = model.network.topology
+    labels = topo.labels
+    ehr = np.asarray(model.ehr, dtype=float)
+    if ehr.shape != (topo.n_vessels,):
+        raise ValueError(f"ehr has shape {ehr.shape}, expected ({topo.n_vessels},)")
+    bad = np.flatnonzero(~np.isfinite(ehr) | (ehr <= 0))
+    if bad.size:
+        v = int(bad[0])
+        raise ValueError(f"vessel {labels[v]}: wall stiffness Eh/r0 = {ehr[v]!r} must be positive")
+    for name in ("friction_viscous", "friction_boundary"):
+        f = np.asarray(getattr(model, name), dtype=float)
+        if f.shape != (topo.n_vessels,) or np.any(~np.isfinite(f) | (f < 0)):
+            raise ValueError(f"{name} must be a non-negative finite array of shape ({topo.n_vessels},)")
+    q = np.asarray(model.inflow.samples, dtype=float)
+    if not np.all(np.isfinite(q)):
+        raise ValueError("the inflow has non-finite samples")
+    if model.outlet.n_outlets != len(topo.terminals):
+        raise ValueError(
+            f"the outlet covers {model.outlet.n_outlets} terminals but the network has "
+            f"{len(topo.terminals)}"
+        )
+    period = model.inflow.period
+    dt = period / settings.steps_per_period
+    h = np.asarray(model.grid_spacing(), dtype=float)
+    c = np.asarray(initial_wave_speed(model))
+    cfl = c * dt / h
+    worst = int(np.argmax(cfl))
+    if not cfl[worst] <= settings.cfl_max:
+        raise ValueError(
+            f"CFL condition violated in vessel {labels[worst]}: c·dt/h = {cfl[worst]:.3f} > "
+            f"{settings.cfl_max} (c = {c[worst]:.1f} cm/s, dt = {dt:.3e} s, h = {h[worst]:.4f} cm); "
+            f"increase steps_per_period (now {settings.steps_per_period})"
+        )
+    term_labels = tuple(labels[t] for t in topo.terminals)
+    model.outlet.check(
+        steps_per_period=settings.steps_per_period, period=period, labels=term_labels
+    )
+
+
+# ----------------------------------------------------------------------------------
+# The step
+
+
+class _State(eqx.Module):
+    q: Array
+    a: Array
+    outlet: Any
+    outlet_block: Any
+    jp: tuple[Array, ...]
+    jph: tuple[Array, ...]
+    step: Array
+    status: Array
+    failed_step: Array
+    max_jres: Array
+    max_ores: Array
+    max_cfl: Array
+
+
+def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
+    rho = model.rho
+    period = model.inflow.period
+    n_per = settings.steps_per_period
+    dt = period / n_per
+    nv = jnp.asarray(lay.node_vessel)
+    a0_v = model.network.area0
+    h_v = model.grid_spacing()
+    th_v = dt / h_v
+    ehr_v = model.ehr
+    fv_v, fb_v = model.friction_viscous, model.friction_boundary
+    # Per node and per half point parameters (untapered vessels).
+    a0n, ehrn, thn, fvn, fbn = (x[nv] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
+    hv = jnp.asarray(lay.half_vessel)
+    a0h, ehrh, thh, fvh, fbh = (x[hv] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
+    half_left = jnp.asarray(lay.half_left)
+    interior = jnp.asarray(lay.interior)
+    ihr = jnp.asarray(lay.interior_hr)
+    root = lay.root
+    f_in = int(lay.first[root])
+    h_in = f_in - root
+    term = jnp.asarray(lay.terminals)
+    t_last = jnp.asarray(lay.last[lay.terminals])
+    t_prev = t_last - 1
+    a0t, ehrt, tht, fvt, fbt = (x[term] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
+    samples = model.inflow.samples
+    k_in = samples.shape[0]
+    q_scale = jnp.maximum(jnp.max(jnp.abs(samples)), 1e-30)
+    p0 = model.p0
+    outlet = model.outlet
+    block = settings.block_samples * settings.steps_per_sample
+    oconst = outlet.prepare(n_per, block, dt)
+    groups = []
+    for g in lay.groups:
+        vs = jnp.asarray(g.vessels)
+        groups.append(
+            dict(
+                nodes=jnp.asarray(g.nodes),
+                halves=jnp.asarray(g.halves),
+                sign=jnp.asarray(g.sign),
+                a0=a0_v[vs],
+                ehr=ehr_v[vs],
+                theta=th_v[vs],
+                fv=fv_v[vs],
+                fb=fb_v[vs],
+            )
+        )
+
+    def inflow_at(n):
+        # Exact sample index arithmetic: t_n = n·T/n_per, sample s = t_n·K/T.
+        num = n * k_in
+        i0 = num // n_per
+        w = (num - i0 * n_per).astype(float) / n_per
+        i0 = jnp.mod(i0, k_in)
+        return (1.0 - w) * samples[i0] + w * samples[jnp.mod(i0 + 1, k_in)]
+
+    def bflux(a, a0, ehr):
+        return (4.0 / 9.0) * ehr / rho * (a * jnp.sqrt(a) / jnp.sqrt(a0) - a0)
+
+    def source(q, a, fv, fb):
+        return -(fv + fb * jnp.sqrt(a)) * q / a
+
+    def pel(a, a0, ehr):
+        return (4.0 / 3.0) * ehr * (jnp.sqrt(a / a0) - 1.0)
+
+    def wave(a, a0, ehr):
+        return jnp.sqrt((2.0 / 3.0) * ehr / rho * jnp.sqrt(a / a0))
+
+    def step(st: _State, ctx: Any) -> _State:
+        n = st.step
+        qo, ao = st.q, st.a
+        r2 = qo * qo / ao + bflux(ao, a0n, ehrn)
+        s2 = source(qo, ao, fvn, fbn)
+        # Half step at i+½ (pairs within vessels only).
+        il, ir = half_left, half_left + 1
+        ah = 0.5 * (ao[il] + ao[ir]) - 0.5 * thh * (qo[ir] - qo[il])
+        qh = 0.5 * (qo[il] + qo[ir]) - 0.5 * thh * (r2[ir] - r2[il]) + 0.25 * dt * (s2[il] + s2[ir])
+        r2h = qh * qh / ah + bflux(ah, a0h, ehrh)
+        s2h = source(qh, ah, fvh, fbh)
+        # Full step at interior points.
+        hr, hl = ihr, ihr - 1
+        thi = thn[interior]
+        a_int = ao[interior] - thi * (qh[hr] - qh[hl])
+        q_int = qo[interior] - thi * (r2h[hr] - r2h[hl]) + 0.5 * dt * (s2h[hr] + s2h[hl])
+        an = ao.at[interior].set(a_int)
+        qn = qo.at[interior].set(q_int)
+        # Inlet: prescribed flow, ghost half flux averaging to the boundary flows.
+        q_in_new = inflow_at(n + 1)
+        q_in_old = inflow_at(n)
+        q_ghost = q_in_new + q_in_old - qh[h_in]
+        an = an.at[f_in].set(ao[f_in] - thn[f_in] * (qh[h_in] - q_ghost))
+        qn = qn.at[f_in].set(q_in_new)
+        # Junctions, batched by kind.
+        jp, jph, jres = [], [], jnp.zeros(())
+        for g, pg, phg in zip(groups, st.jp, st.jph, strict=True):
+            nodes, halves = g["nodes"], g["halves"]
+            q1, a1, p_sol, ph_sol, res = solve_junctions(
+                q_old=qo[nodes],
+                a_old=ao[nodes],
+                q_half=qh[halves],
+                a_half=ah[halves],
+                r2_half=r2h[halves],
+                s_half=s2h[halves],
+                theta=g["theta"],
+                sign=g["sign"],
+                a0=g["a0"],
+                ehr=g["ehr"],
+                fv=g["fv"],
+                fb=g["fb"],
+                rho=rho,
+                dt=dt,
+                p_guess=pg,
+                ph_guess=phg,
+                n_iter=settings.junction_iters,
+            )
+            qn = qn.at[nodes].set(q1)
+            an = an.at[nodes].set(a1)
+            jp.append(p_sol)
+            jph.append(ph_sol)
+            jres = jnp.maximum(jres, jnp.max(res))
+        # Outlets: outgoing characteristic + q = a p + b.
+        ql, qm, al, am = qo[t_last], qo[t_prev], ao[t_last], ao[t_prev]
+        cl, cm = wave(al, a0t, ehrt), wave(am, a0t, ehrt)
+        ul, um = ql / al, qm / am
+        hpl = source(ql, al, fvt, fbt) / (cl - ul)
+        hpm = source(qm, am, fvt, fbt) / (cm - um)
+        ch = (ul + cl) * tht
+        q_r = ql - (ql - qm) * ch
+        a_r = al - (al - am) * ch
+        c_r = cl - (cl - cm) * ch
+        hp_r = hpl - (hpl - hpm) * ch
+        u_r = q_r / a_r
+        ca, cb = outlet.affine(oconst, ctx, st.outlet, n, dt)
+        w = c_r - u_r
+        x = al
+        for _ in range(settings.outlet_iters):
+            sq = jnp.sqrt(x / a0t)
+            p_tot = p0 + (4.0 / 3.0) * ehrt * (sq - 1.0)
+            f = x + (ca * p_tot + cb - q_r) / w - a_r - hp_r * dt
+            df = 1.0 + ca * (2.0 / 3.0) * ehrt / jnp.sqrt(x * a0t) / w
+            x = x - f / df
+        p_out = p0 + pel(x, a0t, ehrt)
+        q_out = ca * p_out + cb
+        ores = jnp.max(jnp.abs(x + (q_out - q_r) / w - a_r - hp_r * dt) / a0t)
+        an = an.at[t_last].set(x)
+        qn = qn.at[t_last].set(q_out)
+        out_new = outlet.update(oconst, ctx, st.outlet, p_out, q_out, n, dt)
+        # Run-time checks, first failure wins; a failed state stays frozen.
+        finite = jnp.all(jnp.isfinite(qn)) & jnp.all(jnp.isfinite(an))
+        positive = jnp.all(an > 0)
+        a_safe = jnp.where(an > 0, an, a0n)
+        cfl = jnp.max((jnp.abs(qn / a_safe) + wave(a_safe, a0n, ehrn)) * thn)
+        cfl = jnp.where(finite, cfl, 0.0)
+        newton_bad = (jres > settings.newton_rtol * q_scale) | (ores > settings.newton_rtol)
+        newton_bad = newton_bad | ~jnp.isfinite(jres) | ~jnp.isfinite(ores)
+        code = jnp.where(
+            ~finite,
+            Status.NON_FINITE,
+            jnp.where(
+                ~positive,
+                Status.NEGATIVE_AREA,
+                jnp.where(
+                    cfl > settings.cfl_max,
+                    Status.CFL_VIOLATED,
+                    jnp.where(newton_bad, Status.NEWTON_RESIDUAL, Status.OK),
+                ),
+            ),
+        ).astype(jnp.int32)
+        was_ok = st.status == Status.OK
+        now_ok = was_ok & (code == Status.OK)
+        new = _State(
+            q=qn,
+            a=an,
+            outlet=out_new,
+            outlet_block=st.outlet_block,
+            jp=tuple(jp),
+            jph=tuple(jph),
+            step=n + 1,
+            status=jnp.where(was_ok, code, st.status),
+            failed_step=jnp.where(was_ok & (code != Status.OK), n + 1, st.failed_step),
+            max_jres=jnp.where(now_ok, jnp.maximum(st.max_jres, jres), st.max_jres),
+            max_ores=jnp.where(now_ok, jnp.maximum(st.max_ores, ores), st.max_ores),
+            max_cfl=jnp.where(now_ok, jnp.maximum(st.max_cfl, cfl), st.max_cfl),
+        )
+        frozen = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(now_ok, a, b),
+            (new.q, new.a, new.outlet, new.jp, new.jph),
+            (st.q, st.a, st.outlet, st.jp, st.jph),
+        )
+        return eqx.tree_at(
+            lambda s: (s.q, s.a, s.outlet, s.jp, s.jph), new, frozen
+        )
+
+    def init() -> _State:
+        a = a0n
+        q = jnp.full_like(a, 1e-12)
+        jp = tuple(jnp.zeros(g["nodes"].shape[0]) for g in groups)
+        bstate, sstate = outlet.init_state(p0, n_per, block)
+        return _State(
+            q=q,
+            a=a,
+            outlet=sstate,
+            outlet_block=bstate,
+            jp=jp,
+            jph=jp,
+            step=jnp.zeros((), jnp.int64),
+            status=jnp.zeros((), jnp.int32),
+            failed_step=jnp.full((), -1, jnp.int64),
+            max_jres=jnp.zeros(()),
+            max_ores=jnp.zeros(()),
+            max_cfl=jnp.zeros(()),
+        )
+
+    probe = jnp.stack([jnp.asarray(lay.first), jnp.asarray(lay.mid), jnp.asarray(lay.last)])
+    probe_v = nv[probe]
+
+    def record(st: _State):
+        a = st.a[probe]
+        p = p0 + pel(a, a0_v[probe_v], ehr_v[probe_v])
+        return p, st.q[probe], a
+
+    def begin(st: _State):
+        return outlet.begin_block(oconst, st.outlet_block, st.step, dt)
+
+    def end(st: _State, ctx) -> _State:
+        bstate, sstate = outlet.end_block(oconst, ctx, st.outlet_block, st.outlet)
+        return eqx.tree_at(lambda s: (s.outlet_block, s.outlet), st, (bstate, sstate))
+
+    return step, init, record, dt, begin, end
+
+
+def _period_runner(model: Model, settings: SolverSettings, lay: _Layout):
+    step, init, record, dt, begin, end = _make_step(model, settings, lay)
+    n_sub = settings.steps_per_sample
+    n_blocks = settings.samples_per_period // settings.block_samples
+
+    def sample_fn(st, ctx):
+        st = jax.lax.scan(lambda s, _: (step(s, ctx), None), st, None, length=n_sub)[0]
+        return st, record(st)
+
+    if settings.checkpoint:
+        sample_fn = jax.checkpoint(sample_fn)
+
+    def block_fn(st, _):
+        ctx = begin(st)
+        st, rec = jax.lax.scan(
+            lambda s, _: sample_fn(s, ctx), st, None, length=settings.block_samples
+        )
+        return end(st, ctx), rec
+
+    if settings.checkpoint:
+        block_fn = jax.checkpoint(block_fn)
+
+    def period_fn(st):
+        st, rec = jax.lax.scan(block_fn, st, None, length=n_blocks)
+        rec = jax.tree_util.tree_map(
+            lambda x: x.reshape((settings.samples_per_period,) + x.shape[2:]), rec
+        )
+        return st, rec
+
+    def inlet_p_mmhg(rec):
+        return rec[0][:, 0, lay.root] / MMHG
+
+    return period_fn, init, inlet_p_mmhg, dt
+
+
+def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solution:
+    """Simulate the network to periodic steady state (pure; jit/vmap/grad-able).
+
+    Arguments:
+        model: The [`Model`][cte_jax.Model].
+        settings: Static [`SolverSettings`][cte_jax.SolverSettings] (default: the
+            reference's dt = T/16384, 1024 samples, convergence loop).
+
+    Returns:
+        A [`Solution`][cte_jax.Solution]. Failures at run time (CFL, non-finite,
+        negative area, Newton residual) are reported in `status`, never raised; the
+        state is frozen at the last good step so all values stay finite.
+
+    Raises:
+        ValueError: from [`check_model`][cte_jax.check_model] when the model is
+            concrete (not traced): CFL at rest, outlet/inflow mismatch, bad values.
+    """
+    settings = settings or SolverSettings()
+    if _is_concrete(model):
+        check_model(model, settings)
+    lay = _layout(model.network.topology)
+    period_fn, init, inlet_p, dt = _period_runner(model, settings, lay)
+    s_per = settings.samples_per_period
+    v = model.n_vessels
+    st0 = init()
+    rec0 = (jnp.zeros((s_per, 3, v)),) * 3
+    progress = settings.progress
+
+    def report(k, sse):
+        if progress is not None:
+            jax.debug.callback(lambda a, b: progress(int(a), float(b)), k, sse)
+
+    if settings.fixed_periods is not None:
+
+        def body(carry, _):
+            st, prev, _, k, _sse = carry
+            st, rec = period_fn(st)
+            pin = inlet_p(rec)
+            sse = jnp.where(k >= 1, jnp.sum((pin - prev) ** 2), jnp.inf)
+            report(k + 1, sse)
+            return (st, pin, rec, k + 1, sse), None
+
+        carry0 = (st0, jnp.zeros(s_per), rec0, jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf))
+        (st, _, rec, periods, sse), _ = jax.lax.scan(
+            body, carry0, None, length=settings.fixed_periods
+        )
+        converged = sse < settings.tol_mmhg2
+    else:
+
+        def cond(carry):
+            return ~carry[5]
+
+        def body(carry):
+            st, prev, _, k, _sse, _fin, triggered, conv = carry
+            st, rec = period_fn(st)
+            pin = inlet_p(rec)
+            k = k + 1
+            sse = jnp.where(k >= 2, jnp.sum((pin - prev) ** 2), jnp.inf)
+            report(k, sse)
+            hit = (k >= 2) & (sse < settings.tol_mmhg2)
+            failed = st.status != Status.OK
+            finished = triggered | failed
+            new_trig = triggered | hit | (k >= settings.max_periods)
+            conv = jnp.where(triggered, conv, hit)
+            return (st, pin, rec, k, sse, finished, new_trig, conv)
+
+        carry0 = (
+            st0,
+            jnp.zeros(s_per),
+            rec0,
+            jnp.zeros((), jnp.int32),
+            jnp.asarray(jnp.inf),
+            jnp.asarray(False),
+            jnp.asarray(False),
+            jnp.asarray(False),
+        )
+        st, _, rec, periods, sse, _, _, converged = jax.lax.while_loop(cond, body, carry0)
+    p, q, a = rec
+    per = model.inflow.period
+    t = (periods - 1) * per + (jnp.arange(s_per) + 1) * (per / s_per)
+    stats = Stats(
+        max_junction_residual=st.max_jres,
+        max_outlet_residual=st.max_ores,
+        max_cfl=st.max_cfl,
+        last_sse_mmhg2=sse,
+        steps=st.step,
+        failed_step=st.failed_step,
+    )
+    return Solution(
+        t=t,
+        p=p,
+        q=q,
+        area=a,
+        p_mean=jnp.mean(p, axis=0),
+        q_mean=jnp.mean(q, axis=0),
+        area_mean=jnp.mean(a, axis=0),
+        periods=periods,
+        converged=converged,
+        status=st.status,
+        stats=stats,
+        pressure_offset_mmhg=model.convention.pressure_offset_mmhg,
+    )
+
+
+__all__ = [
+    "Solution",
+    "SolverSettings",
+    "Stats",
+    "Status",
+    "check_model",
+    "initial_wave_speed",
+    "simulate",
+]
