@@ -38,31 +38,30 @@ points of the lung they belong to.
 
 **Radii: a generalised Murray law.** At every junction
 
-$$ r_p^{\gamma} = \sum_i r_i^{\gamma}, \qquad \gamma = 2, $$
+$$ r_p^{\gamma} = \sum_i r_i^{\gamma}, \qquad \gamma = 1.85, $$
 
 and every vessel's radius follows from its flow fraction,
 r_v = r_MPA (Q_v / Q_MPA)^{1/γ}, so the relation holds to rounding error at every
 bifurcation and trifurcation and radii decrease along every path. Murray (1926)
-derived γ = 3 for steady laminar flow at minimum work; West, Brown and Enquist
-(1997) showed that in large arteries, where flow is pulsatile and reflections at
-junctions must be avoided, impedance matching requires area preservation, γ = 2,
-with γ → 3 only in small, viscosity-dominated vessels. The default network spans
-r = 1.35 cm down to about 0.1 cm, all in the pulsatile regime (Womersley number 21
-in the MPA, ≳ 1.4 at the terminals), so it uses γ = 2
+derived γ = 3 for steady laminar flow at minimum work, and West, Brown and Enquist
+(1997) argued for area preservation, γ = 2, in large pulsatile arteries. A network
+resolved by CT, however, keeps only the branches the segmentation sees, and its
+calibre falls faster than either law: the 226-vessel network of Colebank et al.
+(2021) has r_MPA = 1.28 cm and 114 terminals of mean radius 0.11 cm, i.e.
+r_term ≈ r_MPA·N^{-1/γ} with γ ≈ 1.9. The default network is meant to stand in for
+such a CT network (~100 terminals of radius ≈ 0.1 cm, so that the paper's
+structured-tree parameters give normotensive pressures: a mean MPA pressure of about
+12 mmHg at 5.4 l/min), so it uses γ = 1.85
 ([`BRANCHING_EXPONENT`][cte_jax.default_case.BRANCHING_EXPONENT]); the structured
 trees attached at its terminals (α = 0.88, β = 0.68, for which α^ξ + β^ξ = 1 at
-ξ ≈ 3.0) continue it with Murray's exponent. γ = 2 is also what the sizes require:
-with ~100 terminals of radius ≤ 0.2 cm below an MPA of radius 1.3 cm,
-Σ r_t^γ = r_MPA^γ has no solution for γ ≥ 2.7 (100 · 0.2^2.7 = 1.3 < 1.3^2.7 = 2.0).
-With γ = 2 and ~100 terminals the mean terminal radius is about
-r_MPA / √100 ≈ 0.13 cm.
+ξ ≈ 3.0) continue it with Murray's exponent.
 
 **Asymmetry.** At a bifurcation the area ratio κ = (r_minor / r_major)² is drawn
 from a normal distribution of mean
 [`ASYMMETRY_RATIO`][cte_jax.default_case.ASYMMETRY_RATIO] = 0.6 (standard deviation
 0.15, clipped to [0.3, 1]). The mean is the asymmetry ratio (β/α)² = (0.68/0.88)²
 of the structured-tree scaling of Olufsen et al. (2000) with the pulmonary α, β of
-Colebank et al. (2021). With γ = 2 the flows (territory sizes) split as κ : 1.
+Colebank et al. (2021). The flows (territory sizes) split as κ^{γ/2} : 1.
 
 **Lengths.** The target length of an internal vessel is L* = λ r e^{σz},
 z ~ N(0, 1), with λ = [`LENGTH_RADIUS_RATIO`][cte_jax.default_case.LENGTH_RADIUS_RATIO]
@@ -157,16 +156,22 @@ R_MIN: float = 0.00075
 SEED: int = 20210701
 """Seed of the numpy generator that draws the network's random choices."""
 
-BRANCHING_EXPONENT: float = 2.0
-"""γ of the generalised Murray law r_p^γ = Σ r_i^γ (area preserving; West et al. 1997)."""
+BRANCHING_EXPONENT: float = 1.85
+"""γ of the generalised Murray law r_p^γ = Σ r_i^γ (Murray 1926 has γ = 3).
+
+1.85 reproduces the calibre of CT-resolved pulmonary trees: the 226-vessel network of
+Colebank et al. (2021) has r_MPA = 1.28 cm and 114 terminals of mean radius 0.11 cm,
+i.e. r_term ≈ r_MPA · N^{-1/γ} with γ ≈ 1.9 (the segmentation resolves fewer small
+branches than the full tree has). With it the built-in normotensive case gives a mean
+MPA pressure of about 12 mmHg at 5.4 l/min."""
 
 ASYMMETRY_RATIO: float = 0.6
 """Mean area ratio κ = (r_minor/r_major)² at a bifurcation; (β/α)² = (0.68/0.88)² ≈ 0.60."""
 
-MPA_RADIUS: float = 1.35
+MPA_RADIUS: float = 1.3
 """Radius of the main pulmonary artery (cm)."""
 
-TERMINAL_RADIUS: float = 0.168
+TERMINAL_RADIUS: float = 0.14
 """A vessel whose radius is at most this (cm) is terminal; larger ones divide again."""
 
 LENGTH_RADIUS_RATIO: float = 10.0
@@ -518,11 +523,11 @@ def _generate() -> Network:
 def default_network() -> Network:
     """The generated pulmonary arterial network of the default case.
 
-    199 vessels (MPA, LPA, RPA, 5 lobar arteries, then segmental and subsegmental
-    generations, down to generation 8) ending in 101 terminals of radius
-    0.09–0.17 cm (mean 0.13 cm); 98 junctions, two of them trifurcations (the RPA
+    197 vessels (MPA, LPA, RPA, 5 lobar arteries, then segmental and subsegmental
+    generations, down to generation 9) ending in 100 terminals of radius
+    0.07–0.14 cm (mean 0.11 cm); 97 junctions, two of them trifurcations (the RPA
     into the three right lobar arteries, and the left upper lobe artery). Lengths
-    0.5–4.7 cm, total volume 112 ml. Vessels are numbered breadth first:
+    0.5–4.7 cm, total volume 90 ml. Vessels are numbered breadth first:
     0 = MPA, 1 = LPA, 2 = RPA, 3–4 the left and 5–7 the right lobar arteries
     (see [`VESSEL_NAMES`][cte_jax.default_case.VESSEL_NAMES]). The module docstring
     describes the scaling laws. Deterministic and cached: every call returns the

@@ -94,7 +94,7 @@ def test_physiological_sizes(net, arrays):
     r, L = arrays["r"], arrays["L"]
     term = np.asarray(net.terminals)
     assert 1.2 <= r[0] <= 1.4 and 4.0 <= L[0] <= 5.0  # MPA
-    assert 0.9 <= r[1] <= 1.1 and 0.9 <= r[2] <= 1.1  # LPA, RPA
+    assert 0.8 <= r[1] <= 1.1 and 0.8 <= r[2] <= 1.1  # LPA, RPA
     assert r[2] > r[1]  # the right lung is larger
     assert np.all((r[term] >= 0.05) & (r[term] <= 0.2))
     assert 0.08 <= r[term].mean() <= 0.14
