@@ -20,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from .lesions import PHYSICAL, REFERENCE, LossFactors
+
 
 @dataclasses.dataclass(frozen=True)
 class Convention:
@@ -72,6 +74,25 @@ class Convention:
             samples with wrap-around from the last sample to the first (n increments).
             `"open"`: the n − 1 increments of the samples as given (the script's MATLAB
             `diff`).
+        lesion_factors: Multipliers of the lesion loss terms (eqs. 11–13), a
+            [`LossFactors`][cte_jax.lesions.LossFactors]: [`PHYSICAL`][cte_jax.lesions.PHYSICAL]
+            (the printed formulas in cgs, web inertial term |u|u) or
+            [`REFERENCE`][cte_jax.lesions.REFERENCE] (the reference solver applies its cgs
+            coefficients to scaled variables: linear terms ×103.5, quadratic and inertial
+            terms ×10.35, and writes the web term as u², DESIGN.md §5).
+        ring_shortening: If True the ring-lesion vessel is shortened by the lesion length
+            L_s (the lesion, lumped at the vessel's outlet, replaces its last L_s; the
+            Young–Tsai viscous and inertial terms already contain that segment's
+            resistance and inertance). The reference does this (DESIGN.md §5).
+        ring_length_rule: Ring-lesion length L_s when a lesion list gives none.
+            `"severity_scaled"`: L_s = 0.25·severity·L (the reference driver, and the
+            paper's BPA text, which reduces "A_s and L_s from 90 % to 50 %"), so a zero
+            severity is no lesion at all. `"quarter"`: L_s = L/4 (paper Table 3 as
+            printed).
+        ring_inertia_half_step: Time difference of the ring's inertial term
+            (a3/A)(∂q/∂t) in the pressure equation at n+½. `"half_dt"`:
+            (q^{n+½} − q^n)/(Δt/2), the consistent difference; `"full_dt"`:
+            (q^{n+½} − q^n)/Δt (the reference). At n+1 both use (q^{n+1} − q^n)/Δt.
     """
 
     name: str = "consistent"
@@ -85,6 +106,10 @@ class Convention:
     convolution_warmup: bool = False
     wia_definition: Literal["eq27", "reference_script"] = "eq27"
     wia_differencing: Literal["periodic", "open"] = "periodic"
+    lesion_factors: LossFactors = PHYSICAL
+    ring_shortening: bool = True
+    ring_length_rule: Literal["severity_scaled", "quarter"] = "severity_scaled"
+    ring_inertia_half_step: Literal["half_dt", "full_dt"] = "half_dt"
 
     def replace(self, **changes) -> Convention:
         """Return a copy with some fields changed."""
@@ -106,6 +131,10 @@ COLEBANK2021 = Convention(
     convolution_warmup=True,
     wia_definition="reference_script",
     wia_differencing="open",
+    lesion_factors=REFERENCE,
+    ring_shortening=True,
+    ring_length_rule="severity_scaled",
+    ring_inertia_half_step="full_dt",
 )
 """Convention of the authors' reference solver (reproduces `../shared/reference/`)."""
 

@@ -25,12 +25,24 @@ coefficients to its scaled variables, which makes its linear terms (viscous, Dar
 default is 1 (the physical formulas).
 
 **FFR** (eq. 14) = mean distal pressure / mean proximal pressure.
+
+**Lesions in a model**: [`RingLesions`][cte_jax.lesions.RingLesions] and
+[`WebLesions`][cte_jax.lesions.WebLesions] are pytrees held by the
+[`Model`][cte_jax.Model]: the lesion sites (vessel indices) and their positions in
+the input lesion list are static; severity, K_perm and lengths are dynamic,
+differentiable, vmappable leaves. The solver puts the ring loss into the
+pressure-continuity equations of the bifurcation at the ring vessel's outlet and the
+web loss into the 1-to-1 joint between the two segments of a webbed vessel
+([`cte_jax.junctions`][cte_jax.junctions]).
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .units import MU_BLOOD, RHO_BLOOD
@@ -165,3 +177,178 @@ def ffr(
     return (jnp.mean(jnp.asarray(p_distal), axis=-1) + offset) / (
         jnp.mean(jnp.asarray(p_proximal), axis=-1) + offset
     )
+
+
+def ring_length(
+    severity: Float[ArrayLike, "..."],
+    vessel_length: Float[ArrayLike, "..."],
+    rule: Literal["severity_scaled", "quarter"] = "severity_scaled",
+) -> Float[Array, "..."]:
+    """Ring-lesion length L_s (cm) from its severity and the vessel length L.
+
+    Arguments:
+        severity: Area reduction in [0, 1).
+        vessel_length: Length L of the (unshortened) lesion vessel (cm).
+        rule: `"severity_scaled"`: L_s = 0.25·severity·L (the reference driver; zero
+            severity gives no lesion); `"quarter"`: L_s = L/4 (paper Table 3).
+
+    Returns:
+        L_s (cm), differentiable in both arguments.
+    """
+    L = jnp.asarray(vessel_length, dtype=float)
+    if rule == "severity_scaled":
+        return 0.25 * jnp.asarray(severity, dtype=float) * L
+    if rule == "quarter":
+        return 0.25 * L + 0.0 * jnp.asarray(severity, dtype=float)
+    raise ValueError(f"unknown ring length rule {rule!r}; use 'severity_scaled' or 'quarter'")
+
+
+class RingLesions(eqx.Module):
+    """Ring-like (Young–Tsai) lesions of a model, one entry per lesion.
+
+    Each sits at the outlet of its vessel, in front of the bifurcation there; its
+    loss (eqs. 11–12) enters the pressure-continuity equations to both daughters.
+
+    Attributes:
+        vessel: Model vessel of each lesion (its outlet must be a bifurcation), static.
+        index: Position of each lesion in the input lesion list (for reporting in
+            input order), static.
+        severity: Area reduction 1 − A_s/A_p in [0, 1), shape [R].
+        length: Lesion length L_s (cm), shape [R].
+        vessel_length: Length L of the vessel before any shortening (cm), shape [R]; the
+            reference of the length rule (L_s = 0.25·severity·L).
+    """
+
+    severity: Float[Array, " R"]
+    length: Float[Array, " R"]
+    vessel_length: Float[Array, " R"]
+    vessel: tuple[int, ...] = eqx.field(static=True, default=())
+    index: tuple[int, ...] = eqx.field(static=True, default=())
+
+    @classmethod
+    def build(
+        cls,
+        vessel: tuple[int, ...] | list[int],
+        severity: Float[ArrayLike, " R"],
+        length: Float[ArrayLike, " R"],
+        vessel_length: Float[ArrayLike, " R"],
+        index: tuple[int, ...] | list[int] | None = None,
+    ) -> RingLesions:
+        """Build from sequences (index defaults to 0, 1, …).
+
+        Raises:
+            ValueError: if the array lengths differ from the number of vessels.
+        """
+        vessel = tuple(int(v) for v in vessel)
+        arrs = [jnp.asarray(x, dtype=float).reshape(-1) for x in (severity, length, vessel_length)]
+        for name, a in zip(("severity", "length", "vessel_length"), arrs, strict=True):
+            if a.shape != (len(vessel),):
+                raise ValueError(f"ring lesions: {name} has {a.shape[0]} entries for {len(vessel)} vessels")
+        idx = tuple(range(len(vessel))) if index is None else tuple(int(i) for i in index)
+        return cls(*arrs, vessel=vessel, index=idx)
+
+    @property
+    def n(self) -> int:
+        """Number of ring lesions R."""
+        return len(self.vessel)
+
+
+class WebLesions(eqx.Module):
+    """Web-like (Darcy–Forchheimer) lesions of a model, one entry per lesion.
+
+    A webbed vessel is two segments joined 1-to-1; the loss (eq. 13), with u = q/A at
+    the first segment's outlet, enters the joint's pressure-continuity equations.
+
+    Attributes:
+        vessel: First segment of each webbed vessel (the parent of its 1-to-1 joint),
+            static.
+        index: Position of each lesion in the input lesion list, static.
+        k_perm: Permeability K_perm (cm²), shape [W].
+        length: Lesion length L_w (cm), shape [W].
+    """
+
+    k_perm: Float[Array, " W"]
+    length: Float[Array, " W"]
+    vessel: tuple[int, ...] = eqx.field(static=True, default=())
+    index: tuple[int, ...] = eqx.field(static=True, default=())
+
+    @classmethod
+    def build(
+        cls,
+        vessel: tuple[int, ...] | list[int],
+        k_perm: Float[ArrayLike, " W"],
+        length: Float[ArrayLike, " W"],
+        index: tuple[int, ...] | list[int] | None = None,
+    ) -> WebLesions:
+        """Build from sequences (index defaults to 0, 1, …).
+
+        Raises:
+            ValueError: if the array lengths differ from the number of vessels.
+        """
+        vessel = tuple(int(v) for v in vessel)
+        arrs = [jnp.asarray(x, dtype=float).reshape(-1) for x in (k_perm, length)]
+        for name, a in zip(("k_perm", "length"), arrs, strict=True):
+            if a.shape != (len(vessel),):
+                raise ValueError(f"web lesions: {name} has {a.shape[0]} entries for {len(vessel)} vessels")
+        idx = tuple(range(len(vessel))) if index is None else tuple(int(i) for i in index)
+        return cls(*arrs, vessel=vessel, index=idx)
+
+    @property
+    def n(self) -> int:
+        """Number of web lesions W."""
+        return len(self.vessel)
+
+
+def check_lesions(
+    topology, rings: RingLesions | None, webs: WebLesions | None
+) -> None:
+    """Pre-trace checks of a model's lesions against its topology.
+
+    Arguments:
+        topology: The model network's [`Topology`][cte_jax.Topology].
+        rings, webs: The model's lesions (or None).
+
+    Raises:
+        ValueError: naming the lesion, for a vessel outside the network, a ring whose
+            vessel's outlet is not a bifurcation (e.g. a terminal), a web whose vessel is
+            not joined 1-to-1 to a second segment, two lesions on one junction, and —
+            when the values are concrete — a severity outside [0, 1), a non-positive
+            K_perm, or a negative length.
+    """
+    labels = topology.labels
+    seen: dict[int, str] = {}
+    for kind, les in (("ring", rings), ("web", webs)):
+        if les is None:
+            continue
+        need = 2 if kind == "ring" else 1
+        for k, v in enumerate(les.vessel):
+            where = f"{kind} lesion {k} (input lesion {les.index[k]})"
+            if not 0 <= v < topology.n_vessels:
+                raise ValueError(f"{where}: vessel {v} is not in the {topology.n_vessels}-vessel network")
+            nd = len(topology.daughters[v])
+            if nd != need:
+                what = "a terminal" if nd == 0 else f"a junction with {nd} daughters"
+                site = "a bifurcation" if kind == "ring" else "a 1-to-1 joint (split vessel)"
+                raise ValueError(f"{where}: the outlet of vessel {labels[v]} is {what}, not {site}")
+            if v in seen:
+                raise ValueError(f"{where}: vessel {labels[v]} already carries {seen[v]}")
+            seen[v] = where
+        values = [les.severity, les.length] if kind == "ring" else [les.k_perm, les.length]
+        try:
+            vals = [np.asarray(x, dtype=float) for x in values]
+        except Exception:  # traced: checked at run time through the status
+            continue
+        if kind == "ring":
+            bad = np.flatnonzero(~((vals[0] >= 0.0) & (vals[0] < 1.0)))
+            if bad.size:
+                k = int(bad[0])
+                raise ValueError(f"ring lesion {k}: severity {vals[0][k]} is outside [0, 1)")
+        else:
+            bad = np.flatnonzero(~(vals[0] > 0.0))
+            if bad.size:
+                k = int(bad[0])
+                raise ValueError(f"web lesion {k}: K_perm {vals[0][k]} cm² must be positive")
+        bad = np.flatnonzero(~(vals[1] >= 0.0))
+        if bad.size:
+            k = int(bad[0])
+            raise ValueError(f"{kind} lesion {k}: length {vals[1][k]} cm must be non-negative")

@@ -27,6 +27,7 @@ from jaxtyping import Array, ArrayLike, Float
 from .conventions import CONSISTENT, Convention, get_convention
 from .inflow import Inflow
 from .network import Network
+from .lesions import RingLesions, WebLesions
 from .outlets import Outlet
 from .units import MU_BLOOD, RHO_BLOOD
 from .wall import StiffnessLaw
@@ -74,6 +75,9 @@ class Model(eqx.Module):
             outlet laws and in reported pressures (0 in the reference).
         rho: Blood density (g/cm³), static.
         convention: Modelling conventions, static.
+        mu: Blood viscosity (poise) of the lesion loss terms (eqs. 11–13), static.
+        rings: Ring-like lesions ([`RingLesions`][cte_jax.lesions.RingLesions]) or None.
+        webs: Web-like lesions ([`WebLesions`][cte_jax.lesions.WebLesions]) or None.
     """
 
     network: Network
@@ -85,6 +89,9 @@ class Model(eqx.Module):
     p0: Float[ArrayLike, ""] = 0.0
     rho: float = eqx.field(static=True, default=RHO_BLOOD)
     convention: Convention = eqx.field(static=True, default=CONSISTENT)
+    mu: float = eqx.field(static=True, default=MU_BLOOD)
+    rings: RingLesions | None = None
+    webs: WebLesions | None = None
 
     @classmethod
     def build(
@@ -101,6 +108,8 @@ class Model(eqx.Module):
         gamma_profile: ArrayLike | None = None,
         p0: ArrayLike = 0.0,
         convention: str | Convention = CONSISTENT,
+        rings: RingLesions | None = None,
+        webs: WebLesions | None = None,
     ) -> Model:
         """Assemble a model (pure jnp: may be called inside `jit`/`grad`).
 
@@ -118,6 +127,9 @@ class Model(eqx.Module):
                 inflow period.
             p0: Pressure at A = A0 (dyn/cm²).
             convention: Convention (name or object).
+            rings, webs: Lesions (DESIGN.md §5); their vessels index `network` (a
+                webbed vessel already split in two, see
+                [`build_case`][cte_jax.scenarios.build_case]).
 
         Raises:
             ValueError: if neither or both of `stiffness` and `ehr` are given.
@@ -147,6 +159,9 @@ class Model(eqx.Module):
             p0=jnp.asarray(p0, dtype=float),
             rho=float(rho),
             convention=get_convention(convention),
+            mu=float(mu),
+            rings=rings,
+            webs=webs,
         )
 
     @property

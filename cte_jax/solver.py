@@ -41,7 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from .junctions import solve_junctions
+from .junctions import RingLoss, WebLoss, solve_junctions
+from .lesions import G_WEB, check_lesions, ring_coefficients
 from .model import Model
 from .network import Topology
 from .units import MMHG
@@ -73,6 +74,8 @@ class SolverSettings:
             between the last two periods.
         tol_mmhg2: Convergence threshold on Σ_samples (Δp_inlet)² (mmHg²).
         junction_iters: Newton iterations per junction per step.
+        lesion_iters: Newton iterations per lesion junction (ring bifurcation, web
+            joint) per step.
         outlet_iters: Newton iterations per outlet per step.
         newton_rtol: A junction/outlet residual above this (relative to the flow
             scale max|q_in|) sets `Status.NEWTON_RESIDUAL`.
@@ -91,6 +94,7 @@ class SolverSettings:
     fixed_periods: int | None = None
     tol_mmhg2: float = 1e-3
     junction_iters: int = 3
+    lesion_iters: int = 4
     outlet_iters: int = 3
     newton_rtol: float = 1e-8
     cfl_max: float = 1.0
@@ -115,8 +119,8 @@ class SolverSettings:
             raise ValueError("max_periods must be ≥ 1")
         if self.fixed_periods is not None and self.fixed_periods < 1:
             raise ValueError("fixed_periods must be ≥ 1")
-        if self.junction_iters < 1 or self.outlet_iters < 1:
-            raise ValueError("junction_iters and outlet_iters must be ≥ 1")
+        if self.junction_iters < 1 or self.outlet_iters < 1 or self.lesion_iters < 1:
+            raise ValueError("junction_iters, lesion_iters and outlet_iters must be ≥ 1")
 
     def replace(self, **changes) -> SolverSettings:
         """Return a copy with some fields changed."""
@@ -203,6 +207,7 @@ class _Group:
     halves: np.ndarray  # [J, B] adjacent interior half-point index
     vessels: np.ndarray  # [J, B]
     sign: np.ndarray  # [B]
+    kind: str = "plain"  # "plain", "ring" (row k = ring lesion k) or "web" (row k = web k)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,10 +225,13 @@ class _Layout:
     root: int
     terminals: np.ndarray
     groups: tuple[_Group, ...]
+    rings: tuple[int, ...] = ()
+    webs: tuple[int, ...] = ()
 
 
 @functools.lru_cache(maxsize=64)
-def _layout(topo: Topology) -> _Layout:
+def _layout(topo: Topology, rings: tuple[int, ...] = (), webs: tuple[int, ...] = ()) -> _Layout:
+    """Static layout; `rings`/`webs` are the lesion vessels (own junction groups, lesion order)."""
     n_int = np.asarray(topo.n_intervals, dtype=np.int64)
     off = np.asarray(topo.offsets, dtype=np.int64)
     first = off
@@ -239,8 +247,16 @@ def _layout(topo: Topology) -> _Layout:
     interior = np.flatnonzero(~is_last & ~is_first)
     interior_hr = interior - nv[interior]
     groups = []
-    for deg in (1, 2, 3):
-        js = topo.junctions_of_degree(deg)
+    lesion_sites = set(rings) | set(webs)
+    kinds = [(deg, "plain", None) for deg in (1, 2, 3)]
+    kinds += [(2, "ring", rings), (1, "web", webs)]
+    for deg, kind, sites in kinds:
+        if sites is None:
+            js = tuple(j for j in topo.junctions_of_degree(deg) if j[0] not in lesion_sites)
+        else:
+            js = tuple((v, topo.daughters[v]) for v in sites)
+            if any(len(ds) != deg for _, ds in js):
+                raise ValueError(f"{kind} lesion vessels {sites} need junctions with {deg} daughters")
         if not js:
             continue
         nodes, halves, vessels = [], [], []
@@ -252,7 +268,7 @@ def _layout(topo: Topology) -> _Layout:
             vessels.append([parent, *ds])
         sign = np.array([1.0] + [-1.0] * deg)
         groups.append(
-            _Group(np.asarray(nodes), np.asarray(halves), np.asarray(vessels), sign)
+            _Group(np.asarray(nodes), np.asarray(halves), np.asarray(vessels), sign, kind)
         )
     return _Layout(
         n_nodes=n_nodes,
@@ -268,7 +284,16 @@ def _layout(topo: Topology) -> _Layout:
         root=topo.root,
         terminals=np.asarray(topo.terminals, dtype=np.int64),
         groups=tuple(groups),
+        rings=tuple(rings),
+        webs=tuple(webs),
     )
+
+
+def _lesion_sites(model: Model) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """(ring vessels, web vessels) of a model, in lesion order (static)."""
+    rings = model.rings.vessel if model.rings is not None else ()
+    webs = model.webs.vessel if model.webs is not None else ()
+    return tuple(rings), tuple(webs)
 
 
 # ----------------------------------------------------------------------------------
@@ -326,10 +351,34 @@ def check_model(model: Model, settings: SolverSettings) -> None:
             f"{settings.cfl_max} (c = {c[worst]:.1f} cm/s, dt = {dt:.3e} s, h = {h[worst]:.4f} cm); "
             f"increase steps_per_period (now {settings.steps_per_period})"
         )
+    check_lesions(topo, model.rings, model.webs)
     term_labels = tuple(labels[t] for t in topo.terminals)
     model.outlet.check(
         steps_per_period=settings.steps_per_period, period=period, labels=term_labels
     )
+
+
+# ----------------------------------------------------------------------------------
+# Lesion losses (DESIGN.md §5)
+
+
+def _lesion_loss(model: Model, kind: str, dt: float) -> RingLoss | WebLoss | None:
+    """Per-junction loss data of a junction group (rows in lesion order)."""
+    conv = model.convention
+    factors = conv.lesion_factors
+    if kind == "ring":
+        r = model.rings
+        a1, a2, a3 = ring_coefficients(
+            r.severity, r.length, rho=model.rho, mu=model.mu, factors=factors
+        )
+        tau = 0.5 * dt if conv.ring_inertia_half_step == "half_dt" else dt
+        return RingLoss(a1, a2, a3, tau_half=tau)
+    if kind == "web":
+        w = model.webs
+        lin = factors.linear * model.mu * w.length / w.k_perm
+        quad = factors.quadratic * model.rho * w.length * G_WEB / jnp.sqrt(w.k_perm)
+        return WebLoss(lin, quad, signed_square=factors.signed_square)
+    return None
 
 
 # ----------------------------------------------------------------------------------
@@ -383,6 +432,8 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     outlet = model.outlet
     block = settings.block_samples * settings.steps_per_sample
     oconst = outlet.prepare(n_per, block, dt)
+    if (lay.rings, lay.webs) != _lesion_sites(model):
+        raise ValueError("the layout's lesion sites differ from the model's (use _layout(topo, *_lesion_sites(model)))")
     groups = []
     for g in lay.groups:
         vs = jnp.asarray(g.vessels)
@@ -396,6 +447,8 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
                 theta=th_v[vs],
                 fv=fv_v[vs],
                 fb=fb_v[vs],
+                loss=_lesion_loss(model, g.kind, dt),
+                iters=settings.junction_iters if g.kind == "plain" else settings.lesion_iters,
             )
         )
 
@@ -464,7 +517,8 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
                 dt=dt,
                 p_guess=pg,
                 ph_guess=phg,
-                n_iter=settings.junction_iters,
+                n_iter=g["iters"],
+                loss=g["loss"],
             )
             qn = qn.at[nodes].set(q1)
             an = an.at[nodes].set(a1)
@@ -637,7 +691,7 @@ def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solutio
     settings = settings or SolverSettings()
     if _is_concrete(model):
         check_model(model, settings)
-    lay = _layout(model.network.topology)
+    lay = _layout(model.network.topology, *_lesion_sites(model))
     period_fn, init, inlet_p, dt = _period_runner(model, settings, lay)
     s_per = settings.samples_per_period
     v = model.n_vessels
