@@ -45,5 +45,6 @@ nav:
   - Scenarios: scenarios.md
   - Analysis: analysis.md
   - Virtual BPA: bpa.md
+  - Selection and inference: select_infer.md
   - Conventions: conventions.md
   - Command line: cli.md
