@@ -89,10 +89,13 @@ class Convention:
             paper's BPA text, which reduces "A_s and L_s from 90 % to 50 %"), so a zero
             severity is no lesion at all. `"quarter"`: L_s = L/4 (paper Table 3 as
             printed).
-        ring_inertia_half_step: Time difference of the ring's inertial term
-            (a3/A)(∂q/∂t) in the pressure equation at n+½. `"half_dt"`:
-            (q^{n+½} − q^n)/(Δt/2), the consistent difference; `"full_dt"`:
-            (q^{n+½} − q^n)/Δt (the reference). At n+1 both use (q^{n+1} − q^n)/Δt.
+        lesion_half_step: Which lesion loss enters the junction's pressure equation at
+            n+½ (the ghost-point half step). `"half_step"`: Δp of the parent's n+½
+            boundary values, with the ring's inertial term (q^{n+½} − q^n)/Δt (the
+            reference). `"full_step"`: the n+1 loss Δp(q^{n+1}, A^{n+1}) in both
+            equations. The half-step form has a window of instability when the
+            lesion's resistance is a few characteristic impedances ρc/A; the
+            full-step form does not ([`cte_jax.junctions`][cte_jax.junctions]).
     """
 
     name: str = "consistent"
@@ -109,7 +112,7 @@ class Convention:
     lesion_factors: LossFactors = PHYSICAL
     ring_shortening: bool = True
     ring_length_rule: Literal["severity_scaled", "quarter"] = "severity_scaled"
-    ring_inertia_half_step: Literal["half_dt", "full_dt"] = "half_dt"
+    lesion_half_step: Literal["full_step", "half_step"] = "full_step"
 
     def replace(self, **changes) -> Convention:
         """Return a copy with some fields changed."""
@@ -134,7 +137,7 @@ COLEBANK2021 = Convention(
     lesion_factors=REFERENCE,
     ring_shortening=True,
     ring_length_rule="severity_scaled",
-    ring_inertia_half_step="full_dt",
+    lesion_half_step="half_step",
 )
 """Convention of the authors' reference solver (reproduces `../shared/reference/`)."""
 

@@ -33,10 +33,18 @@ daughter replaces item 4 by p_daughter = p_parent − Δp at n+½ and n+1, Δp e
 with the *parent's* boundary flow and area at the same time level:
 
 - ring (Young–Tsai, eqs. 11–12) at a bifurcation,
-  Δp = a1 q/A² + a2 |q|q/A² + a3 (q − q^n)/(τ A), τ = Δt at n+1 and Δt/2 or Δt at
-  n+½ (`Convention.ring_inertia_half_step`), q^n the parent's boundary flow at n;
+  Δp = a1 q/A² + a2 |q|q/A² + a3 (q − q^n)/(Δt A), q^n the parent's boundary flow
+  at n;
 - web (Darcy–Forchheimer, eq. 13) at the 1-to-1 joint of a split vessel,
   Δp = c_lin u + c_quad g(u), u = q/A, g = |u|u or u².
+
+Which loss enters the n+½ equation is a convention (`Convention.lesion_half_step`):
+`"half_step"` (the reference) evaluates Δp with the parent's n+½ boundary values,
+`Δp(q^{n+½}, A^{n+½})`; `"full_step"` uses the n+1 loss `Δp(q^{n+1}, A^{n+1})` in
+both equations. The reference form has a window of instability: a lumped resistance
+of a few characteristic impedances (R ≈ 3 ρc/A) makes a boundary mode grow
+exponentially, worse at small Courant numbers (measured on a 9-vessel network, see
+`tests/test_lesion_solver.py`); the full-step form is stable there.
 
 With the parent's pressures (P^{n+1}, P^{n+½}) as the unknowns the system stays
 2×2: the parent's branch values follow from them as before, hence Δp, hence the
@@ -61,16 +69,17 @@ class RingLoss(eqx.Module):
             [`ring_coefficients`][cte_jax.lesions.ring_coefficients]).
         a2: Turbulent coefficient (g/cm³), shape [J].
         a3: Inertial coefficient (g/cm²), shape [J].
-        tau_half: Time difference τ of the inertial term at n+½ (s), static.
+        half_step: Evaluate the n+½ loss at the n+½ boundary values (the reference)
+            instead of reusing the n+1 loss, static.
     """
 
     a1: Float[Array, " J"]
     a2: Float[Array, " J"]
     a3: Float[Array, " J"]
-    tau_half: float = eqx.field(static=True, default=0.0)
+    half_step: bool = eqx.field(static=True, default=False)
 
     def __call__(self, q, a, q_n, tau):
-        """(Δp, ∂Δp/∂q, ∂Δp/∂A) at flow q, area a (dyn/cm²), q_n the flow at n."""
+        """(Δp, ∂Δp/∂q, ∂Δp/∂A) at flow q, area a (dyn/cm²); q_n: flow at n, tau: Δt."""
         qa = jnp.abs(q) * q
         inv_a = 1.0 / a
         dp = (self.a1 * q + self.a2 * qa) * inv_a * inv_a + self.a3 * (q - q_n) * inv_a / tau
@@ -86,11 +95,13 @@ class WebLoss(eqx.Module):
         linear: c_lin = f_lin μ L_w / K_perm (g cm⁻² s⁻¹ · cm … dyn s/cm³), shape [J].
         quadratic: c_quad = f_quad ρ L_w G / √K_perm (g/cm³), shape [J].
         signed_square: Inertial term |u|u (True) or u² (False, the reference), static.
+        half_step: As for [`RingLoss`][cte_jax.junctions.RingLoss], static.
     """
 
     linear: Float[Array, " J"]
     quadratic: Float[Array, " J"]
     signed_square: bool = eqx.field(static=True, default=True)
+    half_step: bool = eqx.field(static=True, default=False)
 
     def __call__(self, q, a, q_n, tau):
         """(Δp, ∂Δp/∂q, ∂Δp/∂A) at flow q, area a (q_n, tau unused)."""
@@ -156,17 +167,22 @@ def _make_system(arrays, sign, rho, dt, loss):
         par_kw = {k: (v[:, :1] if getattr(v, "ndim", 0) == 2 else v) for k, v in kw.items()}
         dau_kw = {k: (v[:, 1:] if getattr(v, "ndim", 0) == 2 else v) for k, v in kw.items()}
         q_n = q_old[:, 0]
-        tau_half = loss.tau_half if isinstance(loss, RingLoss) else dt
 
         def system(p, ph):
             b0 = {k: v[:, 0] for k, v in _branches(p[:, None], ph[:, None], **par_kw).items()}
             d1, d1_q, d1_a = loss(b0["q1"], b0["a1"], q_n, dt)
-            dh, dh_q, dh_a = loss(b0["qb"], b0["ahh"], q_n, tau_half)
-            pd, phd = p - d1, ph - dh
+            pd = p - d1
             pd_p = 1.0 - (d1_q * b0["e"] + d1_a * b0["da1"])
             pd_ph = -d1_q * b0["f"]
-            phd_p = -dh_q * b0["dqb"]
-            phd_ph = 1.0 - dh_a * b0["dahh"]
+            if loss.half_step:  # Δp(q^{n+½}, A^{n+½}) at n+½ (the reference)
+                dh, dh_q, dh_a = loss(b0["qb"], b0["ahh"], q_n, dt)
+                phd = ph - dh
+                phd_p = -dh_q * b0["dqb"]
+                phd_ph = 1.0 - dh_a * b0["dahh"]
+            else:  # the n+1 loss in both equations
+                phd = ph - d1
+                phd_p = pd_p - 1.0
+                phd_ph = 1.0 + pd_ph
             bd = _branches(pd[:, None], phd[:, None], **dau_kw)
             sd, s0 = s[:, 1:], s[0, 0]
             g1 = s0 * b0["qb"] + jnp.sum(sd * bd["qb"], axis=1)

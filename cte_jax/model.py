@@ -17,17 +17,19 @@ $$ S(q, A) = -\bigl(f_v + f_b\sqrt{A}\bigr)\,\frac{q}{A} $$
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .conventions import CONSISTENT, Convention, get_convention
 from .inflow import Inflow
-from .network import Network
 from .lesions import RingLesions, WebLesions
+from .network import Network
 from .outlets import Outlet
 from .units import MU_BLOOD, RHO_BLOOD
 from .wall import StiffnessLaw
@@ -192,47 +194,139 @@ class Model(eqx.Module):
         return eqx.tree_at(lambda m: m.ehr, self, e)
 
 
+def _tree_groups(r_host: np.ndarray, params: Sequence[ArrayLike]) -> tuple[np.ndarray, np.ndarray]:
+    """Identical trees: (first index of each group, group of each outlet) (host).
+
+    Outlets are grouped by their concrete parameters (root radius and the concrete ones
+    of k1, k2, k3, Z_trm); a traced scalar is shared by all outlets and does not split
+    groups; a traced per-outlet array disables the grouping.
+    """
+    n = r_host.shape[0]
+    cols = [r_host]
+    for x in params:
+        if isinstance(x, jax.core.Tracer):
+            if jnp.ndim(x) == 0:
+                continue
+            return np.arange(n), np.arange(n)
+        cols.append(np.broadcast_to(np.asarray(x, dtype=float), (n,)))
+    _, first, inv = np.unique(np.stack(cols, axis=1), axis=0, return_index=True,
+                              return_inverse=True)
+    return first, np.asarray(inv).reshape(-1)
+
+
 def tree_outlet(
     network: Network,
     *,
     inflow: Inflow,
     steps_per_period: int,
-    k_sa: tuple[float, float, float] = (2.5e7, -15.0, 8.0e5),
+    k_sa: tuple[ArrayLike, ArrayLike, ArrayLike] = (2.5e7, -15.0, 8.0e5),
     z_trm: ArrayLike = 1.0e5,
     alpha: float = 0.88,
     beta: float = 0.68,
     r_min: float = 0.00075,
     convention: str | Convention = CONSISTENT,
-):
-    """Structured-tree outlets (exact convolution) for every terminal of `network`.
+    kind: str = "fast",
+    poles: ArrayLike | None = None,
+    n_complex: int = 16,
+    n_real: int = 2,
+    n_corrected: int = 16,
+) -> Outlet:
+    """Structured-tree outlets for every terminal of `network` (DESIGN.md §4).
 
-    The admittance kernel y (one period sampled at dt = T/steps_per_period, see
-    [`cte_jax.tree.admittance_kernel`][cte_jax.tree.admittance_kernel]) is computed
-    for a tree rooted at each terminal's radius. Differentiable in k_sa, z_trm and the
-    radii (the tree depth is fixed from the concrete radii).
+    A structured tree is rooted at each terminal's radius (eqs. 1–2, 15–22) with
+    small-artery stiffness k^sa and terminal impedance Z_trm. Identical trees (same
+    root radius and parameters; the 114 normotensive outlets have 18 distinct radii)
+    are computed once. Differentiable in k_sa and z_trm (the tree depth is fixed from
+    the concrete radii).
+
+    - `kind="exact"`: the one-period admittance kernel y (sampled at
+      dt = T/steps_per_period, [`admittance_kernel`][cte_jax.tree.admittance_kernel])
+      in a [`TreeConvolution`][cte_jax.outlets.TreeConvolution] (block-FFT exact
+      convolution; the verification path).
+    - `kind="fast"` (default): the admittance Y_j = 1/Z_j at the K/2 + 1 harmonics
+      ([`root_impedance`][cte_jax.tree.root_impedance]) fitted by a stable pole–residue
+      filter ([`fit_admittance`][cte_jax.poles.fit_admittance]: `n_complex` conjugate
+      pairs and `n_real` real poles placed by vector fitting, residues by linear least
+      squares with the DC admittance exact, `n_corrected` harmonics made exact) in a
+      [`TreePoles`][cte_jax.outlets.TreePoles] outlet. With fixed `poles` the fit is
+      a linear function of Y and may be traced (jit/grad/vmap over k_sa, z_trm).
+
+    Arguments:
+        network: The network (terminal radii must be concrete).
+        inflow: The inflow (its period is the trees' period).
+        steps_per_period: K, solver steps per period.
+        k_sa: Small-artery stiffness (k1, k2, k3) (g cm⁻¹ s⁻², cm⁻¹, g cm⁻¹ s⁻²), each
+            a scalar or one value per terminal.
+        z_trm: Terminal impedance Z_trm (g cm⁻⁴ s⁻¹), scalar or per terminal.
+        alpha, beta, r_min: Tree geometry (r_min in cm).
+        convention: Convention (harmonic time scale, leaf rule, length/viscosity laws,
+            convolution warm-up).
+        kind: `"fast"` or `"exact"`.
+        poles: Fast outlet only: fixed poles, [T, P] (e.g. `outlet.poles` of an earlier
+            fast outlet) or [P]; default: placed from these trees (concrete values).
+        n_complex, n_real: Fast outlet: pole counts of the placement.
+        n_corrected: Fast outlet: harmonics 1 … J with exact steady-state response.
 
     Returns:
-        A [`TreeConvolution`][cte_jax.outlets.TreeConvolution] outlet.
-    """
-    from .outlets import TreeConvolution
-    from .tree import StructuredTree, admittance_kernel, depth_bounds
+        A [`TreePoles`][cte_jax.outlets.TreePoles] (fast) or
+        [`TreeConvolution`][cte_jax.outlets.TreeConvolution] (exact) outlet.
 
+    Raises:
+        ValueError: for traced terminal radii, an unknown `kind`, or a traced fast fit
+            without `poles`.
+    """
+    from .outlets import TreeConvolution, TreePoles
+    from .poles import fit_admittance, passivity_margin
+    from .tree import StructuredTree, admittance_kernel, depth_bounds, root_impedance
+
+    if kind not in ("fast", "exact"):
+        raise ValueError(f"unknown tree outlet kind {kind!r}; choose 'fast' or 'exact'")
     conv = get_convention(convention)
-    term = jnp.asarray(network.terminals)
-    r_t = network.radius[term]
-    try:
-        r_max = float(np.max(np.asarray(r_t)))
-        depth = depth_bounds(r_max, alpha, beta, r_min)
-    except Exception:  # traced radii: the caller must give concrete ones
-        raise ValueError("tree_outlet needs concrete terminal radii for the tree depth") from None
-    shape = r_t.shape
-    k1, k2, k3 = (jnp.broadcast_to(jnp.asarray(k, dtype=float), shape) for k in k_sa)
+    term = np.asarray(network.terminals, dtype=np.int64)
+    if isinstance(network.radius, jax.core.Tracer):
+        raise ValueError("tree_outlet needs concrete terminal radii for the tree depth")
+    r_host = np.asarray(network.radius, dtype=float)[term]
+    r_t = jnp.asarray(r_host)
+    depth = depth_bounds(float(np.max(r_host)), alpha, beta, r_min)
+    k1, k2, k3 = k_sa
+    first, inv = _tree_groups(r_host, (k1, k2, k3, z_trm))
+    n_t = r_host.shape[0]
+
+    def per_group(x):
+        return jnp.broadcast_to(jnp.asarray(x, dtype=float), (n_t,))[jnp.asarray(first)]
+
     tree = StructuredTree(
-        r_t, k1, k2, k3, jnp.broadcast_to(jnp.asarray(z_trm, dtype=float), shape),
+        r_t[jnp.asarray(first)], per_group(k1), per_group(k2), per_group(k3), per_group(z_trm),
         alpha=alpha, beta=beta, r_min=r_min,
     )
-    y = admittance_kernel(tree, steps_per_period, inflow.period, convention=conv, max_depth=depth)
-    return TreeConvolution(kernel=y, period=inflow.period, warmup=conv.convolution_warmup)
+    gather = jnp.asarray(inv)
+    period = inflow.period
+    if kind == "exact":
+        y = admittance_kernel(tree, steps_per_period, period, convention=conv, max_depth=depth)
+        return TreeConvolution(kernel=y[gather], period=period, warmup=conv.convolution_warmup)
+    z = root_impedance(tree, steps_per_period // 2 + 1, period, convention=conv,
+                       max_depth=depth)
+    if poles is not None:
+        poles = np.asarray(poles, dtype=complex)
+        if poles.ndim == 2:
+            if poles.shape[0] != n_t:
+                raise ValueError(f"poles have {poles.shape[0]} rows for {n_t} terminals")
+            poles = poles[first]
+    fit = fit_admittance(1.0 / z, steps_per_period, poles=poles, n_complex=n_complex,
+                         n_real=n_real, n_corrected=n_corrected)
+    if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(fit)):
+        margin = passivity_margin(fit)
+        if np.any(margin < 0):
+            i = int(first[int(np.argmin(margin))])
+            warnings.warn(
+                f"the pole–residue fit of the structured tree at terminal vessel "
+                f"{network.topology.labels[int(term[i])]} is not passive (min Re H / H(1) = "
+                f"{margin.min():.3f}); increase n_complex or use kind='exact'",
+                stacklevel=2,
+            )
+    fit = jax.tree_util.tree_map(lambda x: x[gather], fit)
+    return TreePoles.from_fit(fit, period=period, n_steps=steps_per_period,
+                              warmup=conv.convolution_warmup)
 
 
 def reference_model(
@@ -242,6 +336,7 @@ def reference_model(
     steps_per_period: int = 16384,
     convention: str | Convention = "colebank2021",
     outlet: Outlet | None = None,
+    outlet_kind: str = "fast",
 ) -> Model:
     """The reference solver's model from its input files (Colebank et al. 2021).
 
@@ -252,6 +347,9 @@ def reference_model(
         steps_per_period: Solver steps per period (the tree kernel is sampled at it).
         convention: Convention (default COLEBANK2021, reproducing `../shared/reference`).
         outlet: Override the structured-tree outlet (e.g. a precomputed one).
+        outlet_kind: `"fast"` (pole–residue, default) or `"exact"` (block-FFT
+            convolution) structured-tree outlets; see
+            [`tree_outlet`][cte_jax.tree_outlet].
 
     Returns:
         The [`Model`][cte_jax.Model]: k^la, k^sa, α, β, r_min and Z_trm from the
@@ -268,6 +366,7 @@ def reference_model(
             net, inflow=inflow, steps_per_period=steps_per_period,
             k_sa=(par["fs1"], par["fs2"], par["fs3"]), z_trm=par["Z0"],
             alpha=par["alpha"], beta=par["beta"], r_min=par["rm"], convention=convention,
+            kind=outlet_kind,
         )
     return Model.build(
         net, outlet=outlet, inflow=inflow,

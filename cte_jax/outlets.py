@@ -23,7 +23,8 @@ Provided outlets:
   admittance as the exact one-period convolution
   q^{n+1} = dt·Σ_{m=0}^{K−1} y_m p^{n+1−m} (the reference, DESIGN.md §4 item 5).
 - [`TreePoles`][cte_jax.outlets.TreePoles]: the same admittance as a discrete
-  pole–residue (IIR) filter with O(P) work and state per step (the fast outlet).
+  pole–residue (IIR) filter with O(P) work and state per step (the fast outlet,
+  fitted by [`cte_jax.poles`][cte_jax.poles]).
 """
 
 from __future__ import annotations
@@ -297,42 +298,101 @@ class TreeConvolution(Outlet):
 
 
 class TreePoles(Outlet):
-    r"""Structured-tree outlets as a discrete pole–residue (IIR) filter (fast).
+    r"""Structured-tree outlets as a discrete pole–residue (IIR) filter: the fast outlet.
 
-    H(z) = d + Σ_i Re[r_i / (1 − z_i z⁻¹)] per outlet: with states
-    x_i^{n+1} = z_i x_i^n + r_i p^{n+1},
-    q^{n+1} = d p^{n+1} + Σ_i Re x_i^{n+1}. The impulse response
-    d δ_m + Σ Re(r_i z_i^m) approximates dt·y_m; its steady state matches the
-    exact convolution to the accuracy of the fit at the harmonics carrying the
-    pressure energy. O(P) work and carry per outlet and step, so reverse mode is
-    cheap.
+    The admittance of each outlet is the causal, stable filter
+    (see [`cte_jax.poles`][cte_jax.poles])
+
+    $$ H(z) = d + \sum_{i=1}^{P} \tfrac12\Bigl[\frac{c_i}{z - a_i}
+       + \frac{\bar c_i}{z - \bar a_i}\Bigr], \qquad |a_i| < 1, $$
+
+    i.e. q^{n+1} = d p^{n+1} + Σ_{m≥1} Re(c_i a_i^{m−1}) p^{n+1−m}, evaluated with one
+    complex state per pole, s_i^{n} = Σ_{m≥0} c_i a_i^m p^{n−m}, updated exactly,
+    s_i^{n+1} = a_i s_i^n + c_i p^{n+1}, so that q^{n+1} = d p^{n+1} + Σ_i Re s_i^n
+    (O(P) work and carry per outlet and step; reverse mode stays cheap).
+
+    Optional harmonic correction (`correction` ΔY_j, j = 1 … J): with the DFT
+    P̂_j = (1/K) Σ p^n e^{−iθ_j n} of the outlet pressure over the last completed
+    period (accumulated recursively, θ_j = 2πj/K),
+    q^{n+1} += 2 Re Σ_j ΔY_j P̂_j e^{iθ_j (n+1)}; in the periodic steady state the
+    response at those harmonics is then exactly Y_j (the exact convolution's).
+
+    With `warmup` (the reference, `Convention.convolution_warmup`) the history part
+    (Σ Re s and the correction) is switched on only once the old time exceeds one
+    period, the outlet being purely resistive (q = d p) before — as
+    [`TreeConvolution`][cte_jax.outlets.TreeConvolution]; the states are advanced
+    from t = 0 in both cases.
 
     Attributes:
-        direct: d (cm³ s⁻¹ per dyn cm⁻²), shape [T].
-        residues: r_i, complex, shape [T, P].
-        poles: z_i (|z_i| < 1), complex, shape [T, P].
+        direct: d (cm⁴ s g⁻¹), shape [T].
+        residues: c_i (cm⁴ s g⁻¹), complex, shape [T, P] (real for real poles).
+        poles: a_i (|a_i| < 1), complex, shape [T, P].
+        correction: ΔY_j (cm⁴ s g⁻¹), complex, shape [T, J] (J = 0: pure IIR).
         period: Period of the fitted admittance (s), static.
+        n_steps: Steps per period K the filter was fitted for (dt = T/K), static.
+        warmup: History switched on after the first period, static.
     """
 
     direct: Float[Array, " T"]
     residues: Array
     poles: Array
+    correction: Array
     period: float = eqx.field(static=True)
+    n_steps: int = eqx.field(static=True)
+    warmup: bool = eqx.field(static=True, default=False)
+
+    @classmethod
+    def from_fit(cls, fit: Any, *, period: float, n_steps: int, warmup: bool = False) -> TreePoles:
+        """Build from a [`PoleFit`][cte_jax.poles.PoleFit] with one row per terminal."""
+        return cls(
+            direct=fit.direct, residues=fit.residues, poles=fit.poles,
+            correction=fit.correction, period=float(period), n_steps=int(n_steps),
+            warmup=bool(warmup),
+        )
 
     @property
     def n_outlets(self) -> int:
         return int(jnp.shape(self.direct)[0])
 
+    @property
+    def n_corrected(self) -> int:
+        """Number J of corrected harmonics."""
+        return int(jnp.shape(self.correction)[1])
+
     def init_state(self, p_init, steps_per_period, block):
-        return jnp.zeros(()), jnp.zeros(jnp.shape(self.residues), dtype=jnp.complex128)
+        t, j = self.n_outlets, self.n_corrected
+        s = jnp.zeros(jnp.shape(self.residues), dtype=jnp.complex128)
+        acc = jnp.zeros((t, j), dtype=jnp.complex128)
+        return jnp.zeros(()), (s, acc, acc)
+
+    def _phase(self, level: Array) -> Array:
+        """e^{iθ_j level}, j = 1 … J, by exact integer arithmetic on level mod K."""
+        k = self.n_steps
+        j = jnp.arange(1, self.n_corrected + 1, dtype=jnp.int64)
+        idx = jnp.mod(j * jnp.mod(level, k), k).astype(float)
+        ang = (2.0 * jnp.pi / k) * idx
+        return jax.lax.complex(jnp.cos(ang), jnp.sin(ang))
 
     def affine(self, const, ctx, sstate, step, dt):
-        a = self.direct + jnp.sum(jnp.real(self.residues), axis=1)
-        b = jnp.sum(jnp.real(self.poles * sstate), axis=1)
-        return a, b
+        s, _, p_hat = sstate
+        hist = jnp.sum(jnp.real(s), axis=1)
+        if self.n_corrected:
+            e = self._phase(step + 1)
+            hist = hist + 2.0 * jnp.real(jnp.sum(self.correction * p_hat * e[None, :], axis=1))
+        if self.warmup:
+            hist = jnp.where(step * dt > self.period * (1.0 + 1e-12), hist, 0.0)
+        return self.direct, hist
 
     def update(self, const, ctx, sstate, p_new, q_new, step, dt):
-        return self.poles * sstate + self.residues * p_new[:, None]
+        s, acc, p_hat = sstate
+        s = self.poles * s + self.residues * p_new[:, None]
+        if self.n_corrected:
+            level = step + 1
+            acc = acc + p_new[:, None] * jnp.conj(self._phase(level))[None, :]
+            done = jnp.mod(level, self.n_steps) == 0
+            p_hat = jnp.where(done, acc / self.n_steps, p_hat)
+            acc = jnp.where(done, jnp.zeros_like(acc), acc)
+        return (s, acc, p_hat)
 
     def check(self, *, steps_per_period, period, labels):
         if abs(self.period - period) > 1e-9 * period:
@@ -340,8 +400,21 @@ class TreePoles(Outlet):
                 f"the structured-tree period {self.period} s does not match the inflow "
                 f"period {period} s"
             )
-        if _concrete(self.poles) and np.any(np.abs(np.asarray(self.poles)) >= 1.0):
-            raise ValueError("TreePoles has an unstable pole (|z| ≥ 1)")
+        if self.n_steps != steps_per_period:
+            raise ValueError(
+                f"the pole–residue outlet was fitted for {self.n_steps} steps per period but "
+                f"the solver takes {steps_per_period}; refit it (tree_outlet with "
+                "steps_per_period equal to the solver's)"
+            )
+        if _concrete(self.poles):
+            mag = np.abs(np.asarray(self.poles))
+            bad = np.flatnonzero(np.any(mag >= 1.0, axis=1)) if mag.ndim == 2 else []
+            if len(bad):
+                i = int(bad[0])
+                raise ValueError(
+                    f"TreePoles of terminal vessel {labels[i]} has an unstable pole "
+                    f"(|a| = {mag[i].max():.6f} ≥ 1)"
+                )
 
 
 __all__ = [

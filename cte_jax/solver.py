@@ -371,13 +371,15 @@ def _lesion_loss(model: Model, kind: str, dt: float) -> RingLoss | WebLoss | Non
         a1, a2, a3 = ring_coefficients(
             r.severity, r.length, rho=model.rho, mu=model.mu, factors=factors
         )
-        tau = 0.5 * dt if conv.ring_inertia_half_step == "half_dt" else dt
-        return RingLoss(a1, a2, a3, tau_half=tau)
+        return RingLoss(a1, a2, a3, half_step=conv.lesion_half_step == "half_step")
     if kind == "web":
         w = model.webs
         lin = factors.linear * model.mu * w.length / w.k_perm
         quad = factors.quadratic * model.rho * w.length * G_WEB / jnp.sqrt(w.k_perm)
-        return WebLoss(lin, quad, signed_square=factors.signed_square)
+        return WebLoss(
+            lin, quad, signed_square=factors.signed_square,
+            half_step=conv.lesion_half_step == "half_step",
+        )  # fmt: skip
     return None
 
 

@@ -12,9 +12,12 @@ in numpy/scipy.
 - [`cte_jax.analysis.shear`][cte_jax.analysis.shear]: wall shear stress (eq. 6, Fig. 4).
 - [`cte_jax.analysis.perfusion`][cte_jax.analysis.perfusion]: perfusion maps, flow
   PDFs, KL divergence (eq. 28, Figs. 3, 9) and pathway profiles (Fig. 6).
+- [`cte_jax.analysis.summary`][cte_jax.analysis.summary]: the scalar metrics of one
+  run (R, mean WSS, terminal flow fractions, KL against a baseline) that
+  `cte-jax simulate` reports.
 """
 
-from . import perfusion, shear, wia
+from . import perfusion, shear, summary, wia
 from .perfusion import (
     PathwayProfile,
     TissueAssignment,
@@ -32,6 +35,7 @@ from .perfusion import (
     tissue_points_from_mesh,
 )
 from .shear import boundary_layer_thickness, mean_wall_shear_stress, wall_shear_stress
+from .summary import Baseline, RunAnalysis, key_vessels, load_baseline, run_analysis, run_metrics
 from .wia import (
     LOCATIONS,
     WaveClasses,
@@ -47,7 +51,9 @@ from .wia import (
 
 __all__ = [
     "LOCATIONS",
+    "Baseline",
     "PathwayProfile",
+    "RunAnalysis",
     "TissueAssignment",
     "WaveClasses",
     "WaveIntensity",
@@ -56,7 +62,9 @@ __all__ = [
     "classify_waves",
     "flow_fractions",
     "gaussian_kde",
+    "key_vessels",
     "kl_divergence",
+    "load_baseline",
     "location_waveforms",
     "mean_wall_shear_stress",
     "pathway",
@@ -68,8 +76,11 @@ __all__ = [
     "perfusion_pdf",
     "reflection_coefficient",
     "reflection_index",
+    "run_analysis",
+    "run_metrics",
     "shear",
     "solution_wia",
+    "summary",
     "terminal_end_points",
     "tissue_points_from_mesh",
     "wall_shear_stress",

@@ -10,7 +10,15 @@ from pathlib import Path
 import numpy as np
 
 from ..conventions import CONVENTIONS
+from ..units import PERIOD
 from ._common import CommandError, atomic_output_dir, print_json, write_json
+from ._rundir import (
+    add_analysis_arguments,
+    analyse,
+    check_analysis_arguments,
+    prepare_analysis,
+    write_run_outputs,
+)
 
 NAME = "simulate"
 HELP = "simulate a network to periodic steady state (Lax–Wendroff, structured-tree outlets)"
@@ -32,15 +40,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--convention", choices=sorted(CONVENTIONS), default=None,
                    help="model convention (default: colebank2021 for a reference "
                    "directory, consistent otherwise)")
-    p.add_argument("--outlet", choices=("exact", "fast"), default="exact",
-                   help="structured-tree outlet: exact (block-FFT one-period convolution) "
-                   "or fast (pole–residue; not available yet)")
+    p.add_argument("--outlet", choices=("exact", "fast"), default="fast",
+                   help="structured-tree outlet: fast (pole–residue IIR fit, default) or "
+                   "exact (block-FFT one-period convolution)")
     p.add_argument("--dt", type=float, default=None,
                    help="time step (s); default T/16384 (the reference)")
     p.add_argument("--max-periods", type=int, default=20, help="cap of the convergence loop")
     p.add_argument("--out", metavar="DIR",
                    help="write summary.json, waveforms.npz, terminals.csv, pressure_flow.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_analysis_arguments(p)
 
 
 def _inflow(args, default):
@@ -48,7 +57,26 @@ def _inflow(args, default):
 
     if args.inflow is None:
         return default
-    return read_inflow(args.inflow, period=None if default is None else default.period)
+    period = None if default is None else default.period
+    if period is None and _n_columns(args.inflow) == 1:
+        # A one-column file carries no time: one period of the reference, both ends included.
+        period = PERIOD
+    return read_inflow(args.inflow, period=period)
+
+
+def _n_columns(path) -> int:
+    """Columns of the first data row of a text table (0 if unreadable; the reader reports)."""
+    import re
+
+    try:
+        with open(path) as fh:
+            for line in fh:
+                line = line.split("#", 1)[0].strip()
+                if line:
+                    return len([t for t in re.split(r"[\s,;]+", line) if t])
+    except OSError:
+        return 0
+    return 0
 
 
 def _build(args):
@@ -65,7 +93,7 @@ def _build(args):
         out = tree_outlet(
             case.network, inflow=inflow, steps_per_period=steps, k_sa=tuple(case.k_small),
             z_trm=case.z_terminal, alpha=case.alpha, beta=case.beta, r_min=case.r_min,
-            convention=conv,
+            convention=conv, kind=args.outlet,
         )
         from ..wall import StiffnessLaw
 
@@ -80,7 +108,8 @@ def _build(args):
         inflow = _inflow(args, None)
         steps = _steps(args, inflow.period)
         return reference_model(path, inflow, steps_per_period=steps,
-                               convention=args.convention or "colebank2021"), steps
+                               convention=args.convention or "colebank2021",
+                               outlet_kind=args.outlet), steps
     if path.suffix.lower() in (".yaml", ".yml"):
         import jax.numpy as jnp
 
@@ -119,10 +148,9 @@ def run(args: argparse.Namespace) -> int:
     from ..solver import SolverSettings, Status, simulate
     from ..units import MMHG
 
-    if args.outlet == "fast":
-        raise CommandError("the fast (pole–residue) outlet is not implemented yet; "
-                           "use --outlet exact")
+    check_analysis_arguments(args)
     model, steps = _build(args)
+    actx = prepare_analysis(args, model)
     bar = None
     if sys.stderr.isatty():
         from tqdm import tqdm
@@ -166,10 +194,14 @@ def run(args: argparse.Namespace) -> int:
         "run_time_s": t_run,
         "steps_per_period": steps,
         "convention": model.convention.name,
+        "outlet": args.outlet,
         "n_vessels": topo.n_vessels,
     }
+    analysis = analyse(actx, sol)
+    summary.update(analysis.metrics)
     with atomic_output_dir(args.out) as out:
         if out is not None:
+            write_run_outputs(out, actx, sol, analysis, summary)
             write_json(out / "summary.json", summary)
             np.savez(out / "waveforms.npz", t_s=np.asarray(sol.t), p_mmHg=p, q_ml_s=q, A_cm2=a)
             rows = ["vessel_id,mean_flow_ml_s,mean_p_mmHg,min_p_mmHg,max_p_mmHg"]
