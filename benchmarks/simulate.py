@@ -40,7 +40,10 @@ CONFIGS = {
     "fast_pure_iir": dict(kind="fast", steps=16384, n_corrected=0),
     "fast_dt8192": dict(kind="fast", steps=8192),
     "exact_dt8192": dict(kind="exact", steps=8192),
+    "resistance_floor": dict(kind="resistance", steps=16384),
 }
+"""`resistance_floor`: each tree replaced by its DC resistance 1/Y_0 (not the model: the
+cost of the solver core without any outlet dynamics; its errors are not meaningful)."""
 GRADS = ("grad_solver", "grad_end_to_end")
 
 
@@ -73,6 +76,24 @@ def _outlet(inp, inflow, steps, **kw):
     )
 
 
+def _resistance(inp):
+    import jax.numpy as jnp
+    import numpy as np
+
+    from cte_jax.conventions import COLEBANK2021
+    from cte_jax.outlets import Resistance
+    from cte_jax.tree import StructuredTree, root_impedance
+
+    par = inp.parameters
+    r = np.asarray(inp.network.radius)[np.asarray(inp.network.terminals)]
+    tree = StructuredTree(
+        jnp.asarray(r), *(jnp.full(r.shape, par[k]) for k in ("fs1", "fs2", "fs3", "Z0")),
+        alpha=par["alpha"], beta=par["beta"], r_min=par["rm"],
+    )
+    z0 = jnp.real(root_impedance(tree, 1, 0.85, convention=COLEBANK2021)[:, 0])
+    return Resistance(z0)
+
+
 def _temp_mb(compiled) -> float | None:
     try:
         return compiled.memory_analysis().temp_size_in_bytes / 2**20
@@ -92,7 +113,10 @@ def run_config(name: str, shared: Path, repeat: int) -> dict:
     kind, steps = cfg.pop("kind"), cfg.pop("steps")
     inp, inflow = _setup(shared)
     t0 = time.perf_counter()
-    outlet = jax.block_until_ready(_outlet(inp, inflow, steps, kind=kind, **cfg))
+    if kind == "resistance":
+        outlet = jax.block_until_ready(_resistance(inp))
+    else:
+        outlet = jax.block_until_ready(_outlet(inp, inflow, steps, kind=kind, **cfg))
     t_outlet = time.perf_counter() - t0
     model = reference_model(inp, inflow, steps_per_period=steps, outlet=outlet)
     settings = SolverSettings(steps_per_period=steps)

@@ -16,6 +16,7 @@ jax.config.update("jax_enable_x64", True)
 
 from . import (  # noqa: E402
     analysis,
+    case_model,
     default_case,
     export,
     junctions,
@@ -26,6 +27,15 @@ from . import (  # noqa: E402
     tree,
     units,
     wall,
+)
+from .case_model import (  # noqa: E402
+    CaseModel,
+    cteph_a,
+    cteph_b,
+    cteph_c,
+    cteph_d,
+    normotensive,
+    scenario,
 )
 from .conventions import (  # noqa: E402
     COLEBANK2021,
@@ -48,6 +58,7 @@ __version__ = "0.1.0"
 __all__ = [
     "COLEBANK2021",
     "CONSISTENT",
+    "CaseModel",
     "CONVENTIONS",
     "Convention",
     "Inflow",
@@ -70,7 +81,12 @@ __all__ = [
     "__version__",
     "admittance_kernel",
     "analysis",
+    "case_model",
     "check_model",
+    "cteph_a",
+    "cteph_b",
+    "cteph_c",
+    "cteph_d",
     "default_case",
     "default_lungs",
     "default_network",
@@ -78,11 +94,13 @@ __all__ = [
     "get_convention",
     "junctions",
     "lesions",
+    "normotensive",
     "outlets",
     "parametric_inflow",
     "read_inflow",
     "reference_model",
     "root_impedance",
+    "scenario",
     "scenarios",
     "simulate",
     "treatment",

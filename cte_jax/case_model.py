@@ -35,6 +35,7 @@ H318–H338 (Tables 1–3, eqs. 11–14, Fig. 2).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -111,6 +112,35 @@ class CaseModel:
         """FFR (eq. 14) of every lesion, in the input lesion order."""
         return lesion_ffr(self.model, solution)
 
+    def base_model(self) -> Model:
+        """A reporting model on the base network's vessels (no lesions).
+
+        Geometry: base lengths, the case's (remodelled) radius of each base vessel;
+        Eh/r0 and friction of its first segment; the same outlets (the terminals map
+        one to one, in the same order). For analysis and output keyed by base ids
+        together with [`base_solution`][cte_jax.case_model.CaseModel.base_solution];
+        not for simulation.
+        """
+        case, m = self.case, self.model
+        first = jnp.asarray(case.first_of)
+        base = case.base_network.with_geometry(radius=m.network.radius[first])
+        return eqx.tree_at(
+            lambda x: (x.network, x.ehr, x.friction_viscous, x.friction_boundary, x.rings, x.webs),
+            m,
+            (base, m.ehr[first], m.friction_viscous[first], m.friction_boundary[first], None, None),
+            is_leaf=lambda x: x is None,
+        )
+
+    def base_solution(self, solution: Solution) -> Solution:
+        """The solution with its probe arrays keyed by the base network's vessels."""
+        f = self.base_probes
+        return eqx.tree_at(
+            lambda s: (s.p, s.q, s.area, s.p_mean, s.q_mean, s.area_mean),
+            solution,
+            (f(solution.p), f(solution.q), f(solution.area), f(solution.p_mean),
+             f(solution.q_mean), f(solution.area_mean)),
+        )  # fmt: skip
+
     def lesion_table(self, solution: Solution) -> list[dict]:
         """Per lesion in input order: `{index, type, vessel, ffr}` (vessel = base id)."""
         f = np.asarray(self.lesion_ffr(solution))
@@ -136,9 +166,8 @@ def base_probes(case: Case, x: Float[ArrayLike, "... 3 V"]) -> Float[Array, "...
     x = jnp.asarray(x)
     first = np.asarray(case.first_of)
     last = np.asarray(case.last_of)
-    mid = np.where(first == last, first, first)
     inlet = x[..., 0, first]
-    middle = jnp.where(jnp.asarray(first == last), x[..., 1, mid], x[..., 2, first])
+    middle = jnp.where(jnp.asarray(first == last), x[..., 1, first], x[..., 2, first])
     outlet = x[..., 2, last]
     return jnp.stack([inlet, middle, outlet], axis=-2)
 
@@ -510,7 +539,8 @@ def lesion_sweep(
         values: Severities in [0, 1) or K_perm (cm²), shape [B].
         kind: `"ring"` or `"web"`.
         settings: Solver settings (default the reference's).
-        on_trace: Optional callable run each time the batch is traced (tests).
+        on_trace: Optional callable, called with one argument (1) each time the batch
+            is traced (to check that it compiles once).
 
     Returns:
         A [`SweepResult`][cte_jax.case_model.SweepResult].
@@ -542,6 +572,7 @@ def lesion_sweep(
     )  # fmt: skip
 
 
+@functools.lru_cache(maxsize=16)
 def _sweep_fn(settings: SolverSettings, kind: str, on_trace):
     def member(m: Model, v):
         m = with_lesion_values(m, severity=v) if kind == "ring" else with_lesion_values(m, k_perm=v)
@@ -551,7 +582,7 @@ def _sweep_fn(settings: SolverSettings, kind: str, on_trace):
     @jax.jit
     def run(model, vals):
         if on_trace is not None:
-            on_trace()
+            on_trace(1)
         return jax.vmap(member, in_axes=(None, 0))(model, vals)
 
     return run

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 from .commands._common import CommandError
 
-COMMANDS = ("simulate", "network", "tree", "export", "report")
+COMMANDS = ("simulate", "sweep", "network", "tree", "export", "report")
 """Sub-command modules under `cte_jax.commands`, in the order `--help` lists them."""
 
 

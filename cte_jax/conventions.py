@@ -90,12 +90,15 @@ class Convention:
             severity is no lesion at all. `"quarter"`: L_s = L/4 (paper Table 3 as
             printed).
         lesion_half_step: Which lesion loss enters the junction's pressure equation at
-            n+½ (the ghost-point half step). `"half_step"`: Δp of the parent's n+½
-            boundary values, with the ring's inertial term (q^{n+½} − q^n)/Δt (the
-            reference). `"full_step"`: the n+1 loss Δp(q^{n+1}, A^{n+1}) in both
-            equations. The half-step form has a window of instability when the
-            lesion's resistance is a few characteristic impedances ρc/A; the
-            full-step form does not ([`cte_jax.junctions`][cte_jax.junctions]).
+            n+½ (the ghost-point half step). `"full_step"`: the n+1 loss
+            Δp(q^{n+1}, A^{n+1}) in both equations. `"half_step"`: Δp of the parent's
+            n+½ boundary values, with the ring's inertial term (q^{n+½} − q^n)/Δt, as
+            the reference's source reads. Solved exactly, the half-step form is
+            unstable when a lesion's resistance is near 2·CFL·ρc/A of the lesion vessel
+            (a boundary mode grows; case (a) blows up at step ≈ 700 at web 13, see
+            [`cte_jax.junctions`][cte_jax.junctions]); the full-step form is stable and
+            reproduces the reference's case-(a) outputs to 1e-5 mmHg, so both
+            conventions use it.
     """
 
     name: str = "consistent"
@@ -137,7 +140,7 @@ COLEBANK2021 = Convention(
     lesion_factors=REFERENCE,
     ring_shortening=True,
     ring_length_rule="severity_scaled",
-    lesion_half_step="half_step",
+    lesion_half_step="full_step",
 )
 """Convention of the authors' reference solver (reproduces `../shared/reference/`)."""
 

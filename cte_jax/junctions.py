@@ -39,19 +39,29 @@ with the *parent's* boundary flow and area at the same time level:
   Δp = c_lin u + c_quad g(u), u = q/A, g = |u|u or u².
 
 Which loss enters the n+½ equation is a convention (`Convention.lesion_half_step`):
-`"half_step"` (the reference) evaluates Δp with the parent's n+½ boundary values,
-`Δp(q^{n+½}, A^{n+½})`; `"full_step"` uses the n+1 loss `Δp(q^{n+1}, A^{n+1})` in
-both equations. The reference form has a window of instability: a lumped resistance
-of a few characteristic impedances (R ≈ 3 ρc/A) makes a boundary mode grow
-exponentially, worse at small Courant numbers (measured on a 9-vessel network, see
-`tests/test_lesion_solver.py`); the full-step form is stable there.
+`"full_step"` uses the n+1 loss Δp(q^{n+1}, A^{n+1}) in both equations (default of
+both conventions); `"half_step"` evaluates it with the parent's n+½ boundary values
+Δp(q^{n+½}, A^{n+½}), as the reference's source reads. Solved exactly, the half-step
+form has a window of linear instability: since q^{n+½} = (q_h + q_g)/2 and
+q_g = q_h − (A^{n+1} − A^n)/θ, the n+½ pressure drop feeds back on P^{n+1} with gain
+≈ R·(dA/dp)/(2θ), and a boundary mode grows when the lesion resistance R is near
+2·CFL·ρc/A (measured: eigenvalue 1.066 per step at R ≈ 1.3 ρc/A, CFL 0.48; the
+reference's case (a) blows up at step ≈ 700 at web 13). The full-step form has no
+such window and reproduces the reference's case-(a) outputs to 1e-5 mmHg.
 
-With the parent's pressures (P^{n+1}, P^{n+½}) as the unknowns the system stays
-2×2: the parent's branch values follow from them as before, hence Δp, hence the
-daughters' pressures P − Δp and their branch values. The Jacobian gains the
-chain-rule terms of Δp (∂Δp/∂q · ∂q_parent/∂P, ∂Δp/∂A · ∂A_parent/∂P) and is no
-longer triangular; it is inverted in closed form. With zero loss coefficients it
-reduces to the plain junction.
+With the parent's pressures (P^{n+1}, P^{n+½}) as the unknowns the system would stay
+2×2 (the parent's branch values follow from them, hence Δp, hence the daughters'
+pressures P − Δp), but that reduced Newton is badly conditioned when the ring's
+inertial term dominates (a3/(Δt A) is up to ~10⁶ g cm⁻⁴ s⁻¹ in case (a), ~300 ρc/A):
+the daughters' pressures then hinge on tiny changes of the parent's flow. The lesion
+junctions therefore carry the parent's flows (Q, Q½) at n+1 and n+½ as two more
+unknowns, with residuals Q − q_parent^{n+1}(P, P½) and Q½ − q_parent^{n+½}(P): the
+4×4 analytic Jacobian has two linear rows, eliminated in closed form to a 2×2 solve;
+a line search over a few fixed step fractions (evaluated at once) guards each step;
+and the previous step's (P, P½, Q, Q½) start the iteration (the lesion flow changes
+slowly). At a root this is exactly the reduced system; with zero loss coefficients
+the daughters' pressures equal the parent's and the plain junction's solution
+results.
 """
 
 from __future__ import annotations
@@ -146,59 +156,110 @@ def _branches(p, ph, *, q_old, a_old, q_half, a_half, r2_half, s_half, theta, s,
     )  # fmt: skip
 
 
-def _make_system(arrays, sign, rho, dt, loss):
-    """The residual/Jacobian function (P, P½) → (q1, a1, G1, G2, J) of one junction group."""
+def _plain_system(arrays, sign, rho, dt):
+    """(P, P½) → (q1, a1, G1, G2, J) of a junction group with pressure continuity."""
     s = sign[None, :]
     kw = dict(arrays, s=s, rho=rho, dt=dt)
-    q_old = arrays["q_old"]
 
-    if loss is None:
-
-        def system(p, ph):
-            b = _branches(p[:, None], ph[:, None], **kw)
-            g1 = jnp.sum(s * b["qb"], axis=1)
-            g2 = jnp.sum(s * b["q1"], axis=1)
-            j11 = jnp.sum(s * b["dqb"], axis=1)
-            j21 = jnp.sum(s * b["e"], axis=1)
-            j22 = jnp.sum(s * b["f"], axis=1)
-            return b["q1"], b["a1"], g1, g2, (j11, jnp.zeros_like(j11), j21, j22)
-
-    else:
-        par_kw = {k: (v[:, :1] if getattr(v, "ndim", 0) == 2 else v) for k, v in kw.items()}
-        dau_kw = {k: (v[:, 1:] if getattr(v, "ndim", 0) == 2 else v) for k, v in kw.items()}
-        q_n = q_old[:, 0]
-
-        def system(p, ph):
-            b0 = {k: v[:, 0] for k, v in _branches(p[:, None], ph[:, None], **par_kw).items()}
-            d1, d1_q, d1_a = loss(b0["q1"], b0["a1"], q_n, dt)
-            pd = p - d1
-            pd_p = 1.0 - (d1_q * b0["e"] + d1_a * b0["da1"])
-            pd_ph = -d1_q * b0["f"]
-            if loss.half_step:  # Δp(q^{n+½}, A^{n+½}) at n+½ (the reference)
-                dh, dh_q, dh_a = loss(b0["qb"], b0["ahh"], q_n, dt)
-                phd = ph - dh
-                phd_p = -dh_q * b0["dqb"]
-                phd_ph = 1.0 - dh_a * b0["dahh"]
-            else:  # the n+1 loss in both equations
-                phd = ph - d1
-                phd_p = pd_p - 1.0
-                phd_ph = 1.0 + pd_ph
-            bd = _branches(pd[:, None], phd[:, None], **dau_kw)
-            sd, s0 = s[:, 1:], s[0, 0]
-            g1 = s0 * b0["qb"] + jnp.sum(sd * bd["qb"], axis=1)
-            g2 = s0 * b0["q1"] + jnp.sum(sd * bd["q1"], axis=1)
-            sdqb = jnp.sum(sd * bd["dqb"], axis=1)
-            se = jnp.sum(sd * bd["e"], axis=1)
-            sf = jnp.sum(sd * bd["f"], axis=1)
-            j11 = s0 * b0["dqb"] + sdqb * pd_p
-            j12 = sdqb * pd_ph
-            j21 = s0 * b0["e"] + se * pd_p + sf * phd_p
-            j22 = s0 * b0["f"] + se * pd_ph + sf * phd_ph
-            q1 = jnp.concatenate([b0["q1"][:, None], bd["q1"]], axis=1)
-            a1 = jnp.concatenate([b0["a1"][:, None], bd["a1"]], axis=1)
-            return q1, a1, g1, g2, (j11, j12, j21, j22)
+    def system(p, ph):
+        b = _branches(p[:, None], ph[:, None], **kw)
+        g1 = jnp.sum(s * b["qb"], axis=1)
+        g2 = jnp.sum(s * b["q1"], axis=1)
+        j11 = jnp.sum(s * b["dqb"], axis=1)
+        j21 = jnp.sum(s * b["e"], axis=1)
+        j22 = jnp.sum(s * b["f"], axis=1)
+        return b["q1"], b["a1"], g1, g2, (j11, jnp.zeros_like(j11), j21, j22)
 
     return system
+
+
+def _lossy_system(arrays, sign, rho, dt, loss):
+    """x = (P, P½, Q, Q½) → (q1, a1, R [..., J, 4], J [..., J, 4, 4]) of a lesion group.
+
+    Augmented form: Q and Q½ stand for the parent's boundary flow at n+1 and n+½ in
+    the loss; R3 = Q − q1_parent(P, P½) and R4 = Q½ − q½_parent(P) close the system.
+    At a root it is the reduced system (daughter pressures P − Δp), but Newton on it
+    is much better conditioned when the loss is inertia-dominated (the reduced 2×2
+    Jacobian nearly cancels there). Leading batch axes of the unknowns are allowed
+    (used by the line search).
+    """
+    s = sign[None, :]
+    kw = dict(arrays, s=s, rho=rho, dt=dt)
+    par = {k: (v[:, :1] if getattr(v, "ndim", 0) == 2 else v) for k, v in kw.items()}
+    dau = {k: (v[:, 1:] if getattr(v, "ndim", 0) == 2 else v) for k, v in kw.items()}
+    q_n = arrays["q_old"][:, 0]
+    s0, sd = sign[0], s[:, 1:]
+
+    def system(p, ph, q, qh):
+        b0 = {k: v[..., 0] for k, v in _branches(p[..., None], ph[..., None], **par).items()}
+        d1, d1_q, d1_a = loss(q, b0["a1"], q_n, dt)
+        pd = p - d1
+        pd_p = 1.0 - d1_a * b0["da1"]
+        pd_q = -d1_q
+        zero = jnp.zeros_like(p)
+        if loss.half_step:  # Δp(Q½, A½) at n+½ (the reference)
+            dh, dh_q, dh_a = loss(qh, b0["ahh"], q_n, dt)
+            phd = ph - dh
+            phd_p, phd_ph, phd_q, phd_qh = zero, 1.0 - dh_a * b0["dahh"], zero, -dh_q
+        else:  # the n+1 loss in both equations
+            phd = ph - d1
+            phd_p, phd_ph, phd_q, phd_qh = pd_p - 1.0, jnp.ones_like(p), pd_q, zero
+        bd = _branches(pd[..., None], phd[..., None], **dau)
+        sqb = jnp.sum(sd * bd["dqb"], axis=-1)
+        se = jnp.sum(sd * bd["e"], axis=-1)
+        sf = jnp.sum(sd * bd["f"], axis=-1)
+        r = jnp.stack(
+            [
+                s0 * b0["qb"] + jnp.sum(sd * bd["qb"], axis=-1),
+                s0 * b0["q1"] + jnp.sum(sd * bd["q1"], axis=-1),
+                q - b0["q1"],
+                qh - b0["qb"],
+            ],
+            axis=-1,
+        )
+        one = jnp.ones_like(p)
+        jac = jnp.stack(
+            [
+                jnp.stack([s0 * b0["dqb"] + sqb * pd_p, zero, sqb * pd_q, zero], axis=-1),
+                jnp.stack(
+                    [
+                        s0 * b0["e"] + se * pd_p + sf * phd_p,
+                        s0 * b0["f"] + sf * phd_ph,
+                        se * pd_q + sf * phd_q,
+                        sf * phd_qh,
+                    ],
+                    axis=-1,
+                ),
+                jnp.stack([-b0["e"], -b0["f"], one, zero], axis=-1),
+                jnp.stack([-b0["dqb"], zero, zero, one], axis=-1),
+            ],
+            axis=-2,
+        )
+        q1 = jnp.concatenate([b0["q1"][..., None], bd["q1"]], axis=-1)
+        a1 = jnp.concatenate([b0["a1"][..., None], bd["a1"]], axis=-1)
+        return q1, a1, r, jac, b0
+
+    return system
+
+
+LINE_SEARCH = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125)
+"""Step fractions tried (all at once) by the lesion-junction Newton's line search."""
+
+
+def _newton_direction(r, jac):
+    """Newton step (dp, dph, dq, dqh) of the augmented 4×4 system (rows 3–4 eliminated)."""
+    # Rows 3–4 are linear in (Q, Q½): dQ = −R3 + c3p dp + c3h dph, dQ½ = −R4 + c4p dp.
+    c3p, c3h, c4p = -jac[:, 2, 0], -jac[:, 2, 1], -jac[:, 3, 0]
+    a11 = jac[:, 0, 0] + jac[:, 0, 2] * c3p
+    a12 = jac[:, 0, 2] * c3h
+    a21 = jac[:, 1, 0] + jac[:, 1, 2] * c3p + jac[:, 1, 3] * c4p
+    a22 = jac[:, 1, 1] + jac[:, 1, 2] * c3h
+    b1 = -r[:, 0] + jac[:, 0, 2] * r[:, 2]
+    b2 = -r[:, 1] + jac[:, 1, 2] * r[:, 2] + jac[:, 1, 3] * r[:, 3]
+    det = a11 * a22 - a12 * a21
+    dp = (b1 * a22 - a12 * b2) / det
+    dph = (a11 * b2 - a21 * b1) / det
+    return dp, dph, -r[:, 2] + c3p * dp + c3h * dph, -r[:, 3] + c4p * dp
 
 
 def solve_junctions(
@@ -221,7 +282,8 @@ def solve_junctions(
     ph_guess: Float[Array, " J"],
     n_iter: int,
     loss: RingLoss | WebLoss | None = None,
-) -> tuple[Array, Array, Array, Array, Array]:
+    q_guess: Float[Array, "2 J"] | None = None,
+) -> tuple[Array, Array, Array, Array, Array, Array]:
     """Solve all junctions of one kind (B = 1 + number of daughters branches).
 
     Arguments:
@@ -238,34 +300,67 @@ def solve_junctions(
         loss: Lumped loss between the parent and every daughter
             ([`RingLoss`][cte_jax.junctions.RingLoss] or
             [`WebLoss`][cte_jax.junctions.WebLoss], one entry per junction), or None
-            for pressure continuity.
+            for pressure continuity. With a loss the parent's flows at n+1 and n+½
+            are carried as two more unknowns (4×4 Newton, reduced to 2×2 by
+            eliminating their two linear rows) with a line search over
+            [`LINE_SEARCH`][cte_jax.junctions.LINE_SEARCH].
+        q_guess: With a loss: initial guess of the parent's flows (Q, Q½) at n+1 and
+            n+½, shape [2, J] — the previous step's (an inertia-dominated lesion
+            changes its flow slowly, so this is a far better start than the branch
+            values at the pressure guess); default those branch values.
 
     Returns:
-        (q_new [J, B], a_new [J, B], P, P_half, residual [J]) where P, P_half are the
-        parent's pressures and the residual is max(|G_1|, |G_2|) in ml/s at the
-        returned solution.
+        (q_new [J, B], a_new [J, B], P, P_half, residual [J], Q [2, J]) where P,
+        P_half are the parent's pressures, the residual is the largest flow residual
+        (ml/s) at the returned solution (conservation at n+½ and n+1; with a loss also
+        the consistency of the two flow unknowns) and Q the parent's flows (Q, Q½) at
+        n+1 and n+½ (the next step's `q_guess`).
     """
-    system = _make_system(
-        dict(q_old=q_old, a_old=a_old, q_half=q_half, a_half=a_half, r2_half=r2_half,
-             s_half=s_half, theta=theta, a0=a0, ehr=ehr, fv=fv, fb=fb),
-        sign, rho, dt, loss,
-    )  # fmt: skip
+    arrays = dict(q_old=q_old, a_old=a_old, q_half=q_half, a_half=a_half, r2_half=r2_half,
+                  s_half=s_half, theta=theta, a0=a0, ehr=ehr, fv=fv, fb=fb)  # fmt: skip
     p, ph = p_guess, ph_guess
-    for _ in range(n_iter):
-        _, _, g1, g2, (j11, j12, j21, j22) = system(p, ph)
-        if loss is None:
+    if loss is None:
+        system = _plain_system(arrays, sign, rho, dt)
+        for _ in range(n_iter):
+            _, _, g1, g2, (j11, _, j21, j22) = system(p, ph)
             # Jacobian [[j11, 0], [j21, j22]] (G_1 does not depend on P^{n+½}).
             dp = -g1 / j11
             dph = -(g2 + j21 * dp) / j22
-        else:
-            det = j11 * j22 - j12 * j21
-            dp = (j12 * g2 - j22 * g1) / det
-            dph = (j21 * g1 - j11 * g2) / det
-        p = p + dp
-        ph = ph + dph
-    q1, a1, g1, g2, _ = system(p, ph)
-    resid = jnp.maximum(jnp.abs(g1), jnp.abs(g2))
-    return q1, a1, p, ph, resid
+            p = p + dp
+            ph = ph + dph
+        q1, a1, g1, g2, _ = system(p, ph)
+        qs = jnp.stack([q1[:, 0], q1[:, 0]])
+        return q1, a1, p, ph, jnp.maximum(jnp.abs(g1), jnp.abs(g2)), qs
+
+    lossy = _lossy_system(arrays, sign, rho, dt, loss)
+    par = {k: (v[:, :1] if v.ndim == 2 else v) for k, v in arrays.items()}
+    if q_guess is None:
+        b0 = _branches(p[:, None], ph[:, None], s=sign[None, :1], rho=rho, dt=dt, **par)
+        q_guess = jnp.stack([b0["q1"][:, 0], b0["qb"][:, 0]])
+    x = jnp.concatenate([jnp.stack([p, ph]), q_guess])  # [4, J]
+    lam = jnp.asarray(LINE_SEARCH)[:, None, None]
+    for _ in range(n_iter):
+        _, _, r, jac, _ = lossy(*x)
+        step = jnp.stack(_newton_direction(r, jac))
+        # Line search on the flow residual (ml/s): the largest fraction that reduces
+        # it, else the best one tried (non-finite trials never win).
+        trial = x[None] + lam * step[None]
+        _, _, rt, _, _ = lossy(*jnp.moveaxis(trial, 1, 0))
+        n0 = jnp.sum(r * r, axis=-1)
+        nt = jnp.sum(rt * rt, axis=-1)
+        nt = jnp.where(jnp.isfinite(nt), nt, jnp.inf)
+        ok = nt <= (1.0 - 1e-4 * lam[:, :, 0]) * n0[None]
+        first = jnp.argmax(ok, axis=0)
+        best = jnp.argmin(nt, axis=0)
+        fracs = jnp.asarray(LINE_SEARCH)
+        frac = jnp.where(
+            jnp.any(ok, axis=0),
+            fracs[first],
+            jnp.where(jnp.isfinite(jnp.min(nt, axis=0)), fracs[best], 0.0),
+        )
+        x = x + frac[None] * jnp.where(jnp.isfinite(step), step, 0.0)
+    q1, a1, r, _, _ = lossy(*x)
+    return q1, a1, x[0], x[1], jnp.max(jnp.abs(r), axis=1), x[2:]
 
 
 def junction_system(
@@ -275,23 +370,60 @@ def junction_system(
     sign: Float[Array, " B"],
     rho: float,
     dt: float,
-    loss: RingLoss | WebLoss | None = None,
     **arrays: Array,
 ) -> tuple[Array, Array, Array, tuple[Array, Array, Array, Array]]:
-    """Residuals (G_1, G_2) and the analytic Jacobian at given parent pressures.
+    """Residuals (G_1, G_2) and the analytic Jacobian of a plain junction group.
 
     For tests and diagnostics; [`solve_junctions`][cte_jax.junctions.solve_junctions]
-    iterates on exactly this system.
+    iterates on exactly this system when there is no loss.
 
     Arguments:
-        p, ph: Parent pressures P^{n+1}, P^{n+½} (elastic, dyn/cm²), shape [J].
-        sign, rho, dt, loss: As for `solve_junctions`.
+        p, ph: Pressures P^{n+1}, P^{n+½} (elastic, dyn/cm²), shape [J].
+        sign, rho, dt: As for `solve_junctions`.
         **arrays: `q_old, a_old, q_half, a_half, r2_half, s_half, theta, a0, ehr, fv, fb`
             as for `solve_junctions`.
 
     Returns:
         (G_1, G_2, a_new [J, B], (J11, J12, J21, J22)), J_ik = ∂G_i/∂(P, P^{n+½})_k.
     """
-    system = _make_system(arrays, sign, rho, dt, loss)
-    _, a1, g1, g2, jac = system(p, ph)
+    _, a1, g1, g2, jac = _plain_system(arrays, sign, rho, dt)(p, ph)
     return g1, g2, a1, jac
+
+
+def lesion_junction_system(
+    p: Float[Array, " J"],
+    ph: Float[Array, " J"],
+    q: Float[Array, " J"] | None = None,
+    q_half: Float[Array, " J"] | None = None,
+    *,
+    sign: Float[Array, " B"],
+    rho: float,
+    dt: float,
+    loss: RingLoss | WebLoss,
+    **arrays: Array,
+) -> tuple[Array, Array, Array]:
+    """Residuals and analytic Jacobian of a lesion junction group (augmented form).
+
+    Arguments:
+        p, ph: Parent pressures P^{n+1}, P^{n+½} (elastic, dyn/cm²), shape [J].
+        q, q_half: The parent-flow unknowns at n+1 and n+½ (ml/s); default the
+            parent's branch values at (p, ph), where the residual is the reduced
+            system's.
+        sign, rho, dt, loss: As for `solve_junctions`.
+        **arrays: The per-branch arrays of `solve_junctions` (`q_half` of the interior
+            half points is passed as `q_half_points`).
+
+    Returns:
+        (R [J, 4], J [J, 4, 4], a_new [J, B]): R = (G_1, G_2, Q − q1_parent,
+        Q½ − q½_parent), J = ∂R/∂(P, P½, Q, Q½); the daughters' pressures are
+        P − Δp(Q, A_parent^{n+1}) and P½ − Δp(Q½, A_parent^{n+½}) (half-step form) or
+        P½ − Δp(Q, A_parent^{n+1}) (full-step form).
+    """
+    arrays = dict(arrays)
+    arrays["q_half"] = arrays.pop("q_half_points")
+    par = {k: (v[:, :1] if v.ndim == 2 else v) for k, v in arrays.items()}
+    b0 = _branches(p[:, None], ph[:, None], s=sign[None, :1], rho=rho, dt=dt, **par)
+    q = b0["q1"][:, 0] if q is None else q
+    q_half = b0["qb"][:, 0] if q_half is None else q_half
+    _, a1, r, jac, _ = _lossy_system(arrays, sign, rho, dt, loss)(p, ph, q, q_half)
+    return r, jac, a1

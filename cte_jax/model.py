@@ -276,8 +276,15 @@ def tree_outlet(
             without `poles`.
     """
     from .outlets import TreeConvolution, TreePoles
-    from .poles import fit_admittance, passivity_margin
-    from .tree import StructuredTree, admittance_kernel, depth_bounds, root_impedance
+    from .poles import fit_admittance, fit_harmonics, passivity_margin
+    from .tree import (
+        StructuredTree,
+        admittance_kernel,
+        depth_bounds,
+        harmonic_frequencies,
+        input_impedance,
+        root_impedance,
+    )
 
     if kind not in ("fast", "exact"):
         raise ValueError(f"unknown tree outlet kind {kind!r}; choose 'fast' or 'exact'")
@@ -304,15 +311,23 @@ def tree_outlet(
     if kind == "exact":
         y = admittance_kernel(tree, steps_per_period, period, convention=conv, max_depth=depth)
         return TreeConvolution(kernel=y[gather], period=period, warmup=conv.convolution_warmup)
-    z = root_impedance(tree, steps_per_period // 2 + 1, period, convention=conv,
-                       max_depth=depth)
-    if poles is not None:
+    n_harm = steps_per_period // 2 + 1
+    if poles is None:
+        # The pole placement needs the whole spectrum (the causal part of the kernel).
+        y = 1.0 / root_impedance(tree, n_harm, period, convention=conv, max_depth=depth)
+    else:
         poles = np.asarray(poles, dtype=complex)
         if poles.ndim == 2:
             if poles.shape[0] != n_t:
                 raise ValueError(f"poles have {poles.shape[0]} rows for {n_t} terminals")
             poles = poles[first]
-    fit = fit_admittance(1.0 / z, steps_per_period, poles=poles, n_complex=n_complex,
+        # With fixed poles only the least-squares and corrected harmonics are read: ~6×
+        # less work and reverse-mode memory through the tree impedance.
+        js = fit_harmonics(steps_per_period, n_corrected)
+        omega = harmonic_frequencies(n_harm, period, conv)[jnp.asarray(js)]
+        z_s = input_impedance(tree, omega, convention=conv, max_depth=depth)
+        y = jnp.ones((z_s.shape[0], n_harm), dtype=z_s.dtype).at[:, jnp.asarray(js)].set(1.0 / z_s)
+    fit = fit_admittance(y, steps_per_period, poles=poles, n_complex=n_complex,
                          n_real=n_real, n_corrected=n_corrected)
     if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(fit)):
         margin = passivity_margin(fit)

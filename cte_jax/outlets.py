@@ -359,40 +359,54 @@ class TreePoles(Outlet):
         """Number J of corrected harmonics."""
         return int(jnp.shape(self.correction)[1])
 
+    def prepare(self, steps_per_period, block, dt):
+        # Real and imaginary parts once per run: the step works in real arithmetic
+        # (complex arithmetic in XLA's CPU loops is several times slower).
+        a, c, g = self.poles, self.residues, 2.0 * self.correction
+        return tuple(f(x) for x in (a, c, g) for f in (jnp.real, jnp.imag))
+
     def init_state(self, p_init, steps_per_period, block):
         t, j = self.n_outlets, self.n_corrected
-        s = jnp.zeros(jnp.shape(self.residues), dtype=jnp.complex128)
-        acc = jnp.zeros((t, j), dtype=jnp.complex128)
-        return jnp.zeros(()), (s, acc, acc)
+        s = jnp.zeros(jnp.shape(self.residues), dtype=float)
+        acc = jnp.zeros((t, j), dtype=float)
+        # (Re s, Im s, Re acc, Im acc, Re W, Im W), W_j = 2 ΔY_j P̂_j of the last period.
+        return jnp.zeros(()), (s, s, acc, acc, acc, acc)
 
-    def _phase(self, level: Array) -> Array:
-        """e^{iθ_j level}, j = 1 … J, by exact integer arithmetic on level mod K."""
+    def _phase(self, level: Array) -> tuple[Array, Array]:
+        """(cos, sin) of θ_j·level, j = 1 … J, by exact integer arithmetic on level mod K."""
         k = self.n_steps
         j = jnp.arange(1, self.n_corrected + 1, dtype=jnp.int64)
         idx = jnp.mod(j * jnp.mod(level, k), k).astype(float)
         ang = (2.0 * jnp.pi / k) * idx
-        return jax.lax.complex(jnp.cos(ang), jnp.sin(ang))
+        return jnp.cos(ang), jnp.sin(ang)
 
     def affine(self, const, ctx, sstate, step, dt):
-        s, _, p_hat = sstate
-        hist = jnp.sum(jnp.real(s), axis=1)
+        sr, _, _, _, wr, wi = sstate
+        hist = jnp.sum(sr, axis=1)
         if self.n_corrected:
-            e = self._phase(step + 1)
-            hist = hist + 2.0 * jnp.real(jnp.sum(self.correction * p_hat * e[None, :], axis=1))
+            cos, sin = self._phase(step + 1)
+            hist = hist + jnp.sum(wr * cos[None, :] - wi * sin[None, :], axis=1)
         if self.warmup:
             hist = jnp.where(step * dt > self.period * (1.0 + 1e-12), hist, 0.0)
         return self.direct, hist
 
     def update(self, const, ctx, sstate, p_new, q_new, step, dt):
-        s, acc, p_hat = sstate
-        s = self.poles * s + self.residues * p_new[:, None]
+        ar, ai, cr, ci, gr, gi = const
+        sr, si, accr, acci, wr, wi = sstate
+        p = p_new[:, None]
+        sr, si = ar * sr - ai * si + cr * p, ar * si + ai * sr + ci * p
         if self.n_corrected:
             level = step + 1
-            acc = acc + p_new[:, None] * jnp.conj(self._phase(level))[None, :]
+            cos, sin = self._phase(level)
+            accr = accr + p * cos[None, :]
+            acci = acci - p * sin[None, :]
             done = jnp.mod(level, self.n_steps) == 0
-            p_hat = jnp.where(done, acc / self.n_steps, p_hat)
-            acc = jnp.where(done, jnp.zeros_like(acc), acc)
-        return (s, acc, p_hat)
+            inv_k = 1.0 / self.n_steps
+            wr = jnp.where(done, (gr * accr - gi * acci) * inv_k, wr)
+            wi = jnp.where(done, (gr * acci + gi * accr) * inv_k, wi)
+            accr = jnp.where(done, 0.0, accr)
+            acci = jnp.where(done, 0.0, acci)
+        return (sr, si, accr, acci, wr, wi)
 
     def check(self, *, steps_per_period, period, labels):
         if abs(self.period - period) > 1e-9 * period:

@@ -9,14 +9,16 @@ acts on the pressure harmonic $j$ only through its value on the unit circle,
 $H(e^{i\theta_j}) = Y_j$ with $\theta_j = 2\pi j/K$. The fast outlet replaces $h$
 by a causal, stable discrete filter
 
-$$ H(z) = d + \sum_{i=1}^{P} \tfrac12\Bigl[\frac{r_i}{1 - a_i z^{-1}}
-   + \frac{\bar r_i}{1 - \bar a_i z^{-1}}\Bigr], \qquad |a_i| < 1, $$
+$$ H(z) = d + \sum_{i=1}^{P} \tfrac12\Bigl[\frac{c_i}{z - a_i}
+   + \frac{\bar c_i}{z - \bar a_i}\Bigr], \qquad |a_i| < 1, $$
 
-whose impulse response is $h_m = d\,\delta_{m0} + \sum_i \Re(r_i a_i^m)$ (real poles
-have real $r_i$, complex poles stand for a conjugate pair). Each pole is one complex
-state updated exactly per step, $x_i^{n+1} = a_i x_i^n + r_i p^{n+1}$,
-$q^{n+1} = d\,p^{n+1} + \sum_i \Re x_i^{n+1}$ — O(P) work and memory per outlet.
-Units: $d$, $r_i$ and $Y_j$ are admittances (cm⁴ s g⁻¹); q in cm³/s for p in
+whose impulse response is $h_0 = d$, $h_m = \sum_i \Re(c_i a_i^{m-1})$ for $m \ge 1$
+(real poles have real $c_i$, a complex pole stands for a conjugate pair; the basis
+$1/(z - a)$ keeps fast poles $|a| \ll 1$ well conditioned). Each pole is one complex
+state updated exactly per step, $s_i^{n+1} = a_i s_i^n + c_i p^{n+1}$, and
+$q^{n+1} = d\,p^{n+1} + \sum_i \Re s_i^{n}$ — O(P) work and memory per outlet
+([`TreePoles`][cte_jax.outlets.TreePoles]).
+Units: $d$, $c_i$ and $Y_j$ are admittances (cm⁴ s g⁻¹); q in cm³/s for p in
 g cm⁻¹ s⁻².
 
 **Pole placement** ([`place_poles`][cte_jax.poles.place_poles], host numpy): relaxed
@@ -45,8 +47,8 @@ $\delta q^{n} = 2\Re\sum_{j=1}^{J} \Delta Y_j\,\hat P_j\,e^{i\theta_j n}$,
 $\Delta Y_j = Y_j - H(e^{i\theta_j})$, where $\hat P_j$ is the DFT of the outlet
 pressure over the last completed period (accumulated recursively, O(J) state). In
 the periodic steady state this is exactly the circular convolution at those
-harmonics; during the transient it lags by one period, like the reference's
-one-period history buffer. Also linear in $Y$.
+harmonics; during the transient it lags by one to two periods (the reference's own
+wrap-around tail acts on pressures about one period old). Also linear in $Y$.
 
 **Checks**: [`fit_report`][cte_jax.poles.fit_report] gives the relative errors of
 the fit against $Y_j$, the largest $|a_i|$ (stability) and the passivity margin
@@ -70,6 +72,7 @@ __all__ = [
     "causal_part",
     "default_weights",
     "fit_admittance",
+    "fit_harmonics",
     "fit_report",
     "fit_residues",
     "frequency_response",
@@ -87,7 +90,7 @@ class PoleFit(eqx.Module):
 
     Attributes:
         direct: d (cm⁴ s g⁻¹), shape [...].
-        residues: r_i (cm⁴ s g⁻¹), complex, shape [..., P] (real for real poles).
+        residues: c_i (cm⁴ s g⁻¹), complex, shape [..., P] (real for real poles).
         poles: a_i (|a_i| < 1), complex, shape [..., P]; the first `n_real` are real.
         correction: ΔY_j = Y_j − H(e^{iθ_j}) for j = 1 … J (cm⁴ s g⁻¹), complex,
             shape [..., J] (J = 0: pure IIR).
@@ -129,6 +132,26 @@ def _fit_harmonics(n_steps: int) -> tuple[np.ndarray, np.ndarray]:
         start = max(start, stop)
     j = np.concatenate(parts)
     return j, np.concatenate(dens)
+
+
+def fit_harmonics(n_steps: int, n_corrected: int = 0) -> np.ndarray:
+    """The harmonics j at which [`fit_admittance`][cte_jax.poles.fit_admittance] reads Y
+    when the poles are given (host).
+
+    With fixed poles only these entries of the admittance are used (the least-squares
+    harmonics, see `fit_residues`, and j = 0 … J of the correction), so a caller that
+    differentiates through the tree impedance may evaluate Z at these harmonics only
+    (about 1300 of the 8193 at K = 16384) and leave the others zero.
+
+    Arguments:
+        n_steps: K, steps per period.
+        n_corrected: J.
+
+    Returns:
+        Sorted harmonic indices, int.
+    """
+    j, _ = _fit_harmonics(n_steps)
+    return np.union1d(j, np.arange(n_corrected + 1))
 
 
 def default_weights(
@@ -351,11 +374,11 @@ def frequency_response(
     poles: Complex[ArrayLike, " P"],
     theta: Float[ArrayLike, " F"],
 ) -> Complex[Array, " F"]:
-    """H(e^{iθ}) = d + Σ_i ½[r_i/(1 − a_i e^{−iθ}) + r̄_i/(1 − ā_i e^{−iθ})] (pure JAX).
+    """H(e^{iθ}) = d + Σ_i ½[c_i/(e^{iθ} − a_i) + c̄_i/(e^{iθ} − ā_i)] (pure JAX).
 
     Arguments:
         direct: d (cm⁴ s g⁻¹).
-        residues: r_i, complex, [P].
+        residues: c_i, complex, [P].
         poles: a_i, complex, [P].
         theta: Angles θ (rad per step), [F]; harmonic j of the period is θ = 2πj/K.
 
@@ -380,7 +403,7 @@ def fit_residues(
     """Residues and direct term for fixed poles: weighted LS with H(1) = Y_0 exactly.
 
     Minimises Σ_j w_j² |H(e^{iθ_j}) − Y_j|² over j = 0 … K/2 − 1 subject to
-    H(1) = d + Σ_i Re(r_i/(1 − a_i)) = Y_0 (the DC admittance 1/Z_0), by eliminating d.
+    H(1) = d + Σ_i Re(c_i/(1 − a_i)) = Y_0 (the DC admittance 1/Z_0), by eliminating d.
     The matrix depends on the poles and weights only (both held constant,
     `stop_gradient`), so the result is linear in `admittance` and differentiable in it.
 
@@ -393,7 +416,7 @@ def fit_residues(
         weights: w_j, [K/2] (default [`default_weights`][cte_jax.poles.default_weights]).
 
     Returns:
-        (d, r): the direct term (real) and the residues (complex, [P]).
+        (d, c): the direct term (real) and the residues (complex, [P]).
     """
     nf = _n_fit(n_steps)
     jh, dens = _fit_harmonics(n_steps)
@@ -550,14 +573,20 @@ def passivity_margin(fit: PoleFit, *, n_dense: int = 65536) -> np.ndarray:
     Returns:
         The margins, shape [N].
     """
+    return np.asarray(_passivity(fit.direct, fit.residues, fit.poles, n_dense))
+
+
+@functools.partial(jax.jit, static_argnums=(3,))
+def _passivity(direct, residues, poles, n_dense: int):
+    """Compiled core of `passivity_margin`: one outlet at a time (bounded memory)."""
     dense = jnp.linspace(0.0, jnp.pi, n_dense)
-    h = jax.vmap(lambda d, r, a: frequency_response(d, r, a, dense))(
-        fit.direct, fit.residues, fit.poles
-    )
-    h0 = jax.vmap(lambda d, r, a: frequency_response(d, r, a, jnp.zeros(1)))(
-        fit.direct, fit.residues, fit.poles
-    )
-    return np.asarray(jnp.min(jnp.real(h), axis=1) / jnp.real(h0[:, 0]))
+
+    def one(x):
+        d, r, a = x
+        h = frequency_response(d, r, a, dense)
+        return jnp.min(jnp.real(h)) / jnp.real(frequency_response(d, r, a, jnp.zeros(1))[0])
+
+    return jax.lax.map(one, (direct, residues, poles))
 
 
 class FitReport(NamedTuple):

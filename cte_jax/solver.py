@@ -94,7 +94,7 @@ class SolverSettings:
     fixed_periods: int | None = None
     tol_mmhg2: float = 1e-3
     junction_iters: int = 3
-    lesion_iters: int = 4
+    lesion_iters: int = 6
     outlet_iters: int = 3
     newton_rtol: float = 1e-8
     cfl_max: float = 1.0
@@ -394,6 +394,7 @@ class _State(eqx.Module):
     outlet_block: Any
     jp: tuple[Array, ...]
     jph: tuple[Array, ...]
+    jq: tuple[Array, ...]  # parent flows (n+1, n+½) of lesion junctions, [2, J] per group
     step: Array
     status: Array
     failed_step: Array
@@ -499,10 +500,10 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         an = an.at[f_in].set(ao[f_in] - thn[f_in] * (qh[h_in] - q_ghost))
         qn = qn.at[f_in].set(q_in_new)
         # Junctions, batched by kind.
-        jp, jph, jres = [], [], jnp.zeros(())
-        for g, pg, phg in zip(groups, st.jp, st.jph, strict=True):
+        jp, jph, jq, jres = [], [], [], jnp.zeros(())
+        for g, pg, phg, qg in zip(groups, st.jp, st.jph, st.jq, strict=True):
             nodes, halves = g["nodes"], g["halves"]
-            q1, a1, p_sol, ph_sol, res = solve_junctions(
+            q1, a1, p_sol, ph_sol, res, q_sol = solve_junctions(
                 q_old=qo[nodes],
                 a_old=ao[nodes],
                 q_half=qh[halves],
@@ -521,11 +522,13 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
                 ph_guess=phg,
                 n_iter=g["iters"],
                 loss=g["loss"],
+                q_guess=None if g["loss"] is None else qg,
             )
             qn = qn.at[nodes].set(q1)
             an = an.at[nodes].set(a1)
             jp.append(p_sol)
             jph.append(ph_sol)
+            jq.append(q_sol)
             jres = jnp.maximum(jres, jnp.max(res))
         # Outlets: outgoing characteristic + q = a p + b.
         ql, qm, al, am = qo[t_last], qo[t_prev], ao[t_last], ao[t_prev]
@@ -584,6 +587,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
             outlet_block=st.outlet_block,
             jp=tuple(jp),
             jph=tuple(jph),
+            jq=tuple(jq),
             step=n + 1,
             status=jnp.where(was_ok, code, st.status),
             failed_step=jnp.where(was_ok & (code != Status.OK), n + 1, st.failed_step),
@@ -593,11 +597,11 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         )
         frozen = jax.tree_util.tree_map(
             lambda a, b: jnp.where(now_ok, a, b),
-            (new.q, new.a, new.outlet, new.jp, new.jph),
-            (st.q, st.a, st.outlet, st.jp, st.jph),
+            (new.q, new.a, new.outlet, new.jp, new.jph, new.jq),
+            (st.q, st.a, st.outlet, st.jp, st.jph, st.jq),
         )
         return eqx.tree_at(
-            lambda s: (s.q, s.a, s.outlet, s.jp, s.jph), new, frozen
+            lambda s: (s.q, s.a, s.outlet, s.jp, s.jph, s.jq), new, frozen
         )
 
     def init() -> _State:
@@ -612,6 +616,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
             outlet_block=bstate,
             jp=jp,
             jph=jp,
+            jq=tuple(jnp.zeros((2, g["nodes"].shape[0])) for g in groups),
             step=jnp.zeros((), jnp.int64),
             status=jnp.zeros((), jnp.int32),
             failed_step=jnp.full((), -1, jnp.int64),

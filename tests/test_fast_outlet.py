@@ -122,6 +122,7 @@ def test_outlet_recursion_matches_frequency_response():
     fit = fit_admittance(y, k, n_corrected=n_corr)
     out = TreePoles.from_fit(fit, period=PERIOD, n_steps=k)
     dt = PERIOD / k
+    const = out.prepare(k, k, dt)
     n_periods = 8
     lev = jnp.arange(1, n_periods * k + 1)
 
@@ -130,9 +131,9 @@ def test_outlet_recursion_matches_frequency_response():
 
         def body(st, x):
             n, p = x
-            a, b = out.affine(None, None, st, n, dt)
+            a, b = out.affine(const, None, st, n, dt)
             q = a * p + b
-            return out.update(None, None, st, p, q, n, dt), q
+            return out.update(const, None, st, p, q, n, dt), q
 
         _, q = jax.lax.scan(body, out.init_state(0.0, k, k)[1], (lev - 1, p_all[:, None]))
         return np.asarray(q[-k:, 0]), np.asarray(lev[-k:])
@@ -149,9 +150,9 @@ def test_outlet_recursion_matches_frequency_response():
     warm = TreePoles.from_fit(fit, period=PERIOD, n_steps=k, warmup=True)
     st = warm.init_state(0.0, k, k)[1]
     for n in range(3):
-        a, b = warm.affine(None, None, st, jnp.asarray(n), dt)
+        a, b = warm.affine(const, None, st, jnp.asarray(n), dt)
         assert float(b[0]) == 0.0
-        st = warm.update(None, None, st, jnp.ones(1), a, jnp.asarray(n), dt)
+        st = warm.update(const, None, st, jnp.ones(1), a, jnp.asarray(n), dt)
 
 
 def test_tree_outlet_groups_identical_trees():
@@ -172,6 +173,12 @@ def test_tree_outlet_groups_identical_trees():
     np.testing.assert_array_equal(np.asarray(fast.poles[0]), np.asarray(fast.poles[1]))
     np.testing.assert_array_equal(np.asarray(fast.residues[0]), np.asarray(fast.residues[3]))
     assert not np.array_equal(np.asarray(fast.residues[0]), np.asarray(fast.residues[2]))
+    # Refit with the poles given: only the fit harmonics of Z are evaluated; same result.
+    again = tree_outlet(net, inflow=pulse_inflow(), steps_per_period=k, convention=COLEBANK2021,
+                        poles=fast.poles)
+    for a, b in ((again.direct, fast.direct), (again.residues, fast.residues),
+                 (again.correction, fast.correction)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=0)
     with pytest.raises(ValueError, match="kind"):
         tree_outlet(net, inflow=pulse_inflow(), steps_per_period=k, kind="poles")
 

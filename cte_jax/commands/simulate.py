@@ -46,6 +46,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dt", type=float, default=None,
                    help="time step (s); default T/16384 (the reference)")
     p.add_argument("--max-periods", type=int, default=20, help="cap of the convergence loop")
+    p.add_argument(
+        "--scenario", choices=("normotensive", "a", "b", "c", "d"), default=None,
+        help="Colebank et al. (2021) scenario (Tables 1-3) applied to the base network: "
+        "lesions, remodelling and outlet trees per case; outputs stay keyed by the base "
+        "network's vessel ids",
+    )  # fmt: skip
+    p.add_argument(
+        "--lesions", metavar="FILE",
+        help="lesion CSV for --scenario: columns type (ring|web), vessel (base id), value "
+        "(severity or K_perm cm^2)[, length cm] (default: the built-in network's 9 ring + "
+        "11 web lesions, or lesions.csv next to a reference directory)",
+    )  # fmt: skip
     p.add_argument("--out", metavar="DIR",
                    help="write summary.json, waveforms.npz, terminals.csv, pressure_flow.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
@@ -128,7 +140,49 @@ def _build(args):
     raise CommandError(f"{path}: give a reference case directory or an openBF .yaml file")
 
 
-def _steps(args, period: float) -> int:
+def _build_scenario(args):
+    """(CaseModel, steps) of `--scenario` on the base network (built-in or reference)."""
+    from ..case_model import default_lesions, scenario
+    from ..default_case import default_case
+    from ..io import read_reference_network
+    from ..scenarios import read_lesions
+
+    lesions = read_lesions(args.lesions) if args.lesions else None
+    if args.network is None:
+        case = default_case()
+        inflow = _inflow(args, case.inflow)
+        base = case.network
+        lesions = default_lesions() if lesions is None else lesions
+        conv = args.convention or "consistent"
+    else:
+        path = Path(args.network)
+        if not path.is_dir():
+            raise CommandError(f"{path}: --scenario needs the built-in network or a reference "
+                               "(normotensive) case directory")
+        for name in ("Sten.txt", "Screen.txt"):
+            f = path / name
+            if f.exists() and f.read_text().strip():
+                raise CommandError(f"{path} already carries lesions ({name}); give the base "
+                                   "(normotensive) network with --scenario")
+        if args.inflow is None:
+            raise CommandError("--inflow is required with a reference case directory "
+                               "(e.g. inputs/QIN.dat)")
+        inflow = _inflow(args, None)
+        base = read_reference_network(path)
+        if lesions is None and args.scenario != "normotensive":
+            near = [d / "lesions.csv" for d in (path, path.parent, path.parent.parent)]
+            found = [f for f in near if f.exists()]
+            if not found:
+                raise CommandError(f"no lesions.csv next to {path}; give --lesions FILE")
+            lesions = read_lesions(found[0])
+        conv = args.convention or "colebank2021"
+    steps = _steps(args, inflow.period)
+    cm = scenario(args.scenario, base, () if lesions is None else lesions, inflow=inflow,
+                  steps_per_period=steps, convention=conv, outlet_kind=args.outlet)
+    return cm, steps
+
+
+def _steps(args, period: float, command: str = "simulate") -> int:
     if args.dt is None:
         return 16384
     if not args.dt > 0:
@@ -136,7 +190,7 @@ def _steps(args, period: float) -> int:
     steps = int(round(period / args.dt))
     if steps % 1024:
         steps = max(1024, int(round(steps / 1024)) * 1024)
-        print(f"cte-jax simulate: dt rounded to T/{steps} = {period / steps:.4e} s "
+        print(f"cte-jax {command}: dt rounded to T/{steps} = {period / steps:.4e} s "
               "(a multiple of 1024 steps per period)", file=sys.stderr)
     return steps
 
@@ -149,8 +203,15 @@ def run(args: argparse.Namespace) -> int:
     from ..units import MMHG
 
     check_analysis_arguments(args)
-    model, steps = _build(args)
-    actx = prepare_analysis(args, model)
+    cm = None
+    if args.scenario is not None:
+        cm, steps = _build_scenario(args)
+        model = cm.model
+    elif args.lesions:
+        raise CommandError("--lesions needs --scenario")
+    else:
+        model, steps = _build(args)
+    actx = prepare_analysis(args, model if cm is None else cm.base_model())
     bar = None
     if sys.stderr.isatty():
         from tqdm import tqdm
@@ -173,6 +234,10 @@ def run(args: argparse.Namespace) -> int:
     t_run = time.perf_counter() - t0
     if bar is not None:
         bar.close()
+    lesion_rows = []
+    if cm is not None:  # report on the base network's vessels
+        lesion_rows = cm.lesion_table(sol)
+        model, sol = cm.base_model(), cm.base_solution(sol)
     topo = model.network.topology
     root = topo.root
     d = topo.daughters[root]
@@ -197,6 +262,10 @@ def run(args: argparse.Namespace) -> int:
         "outlet": args.outlet,
         "n_vessels": topo.n_vessels,
     }
+    if cm is not None:
+        summary["scenario"] = args.scenario
+        summary["n_vessels_simulated"] = cm.model.n_vessels
+        summary["lesions"] = lesion_rows
     analysis = analyse(actx, sol)
     summary.update(analysis.metrics)
     with atomic_output_dir(args.out) as out:
