@@ -123,8 +123,11 @@ def _metrics(cm, sol, conv) -> dict:
     return out
 
 
-def compute(size: str = "full", shared: Path = SHARED, log=print) -> dict:
-    """Run the scenarios; returns the results dictionary rendered by `render`."""
+def compute(size: str = "full", shared: Path = SHARED, log=print, scenarios=None) -> dict:
+    """Run the scenarios (default: all at `full`, normotensive and a at `small`).
+
+    Returns the results dictionary rendered by `render`.
+    """
     import jax
 
     from cte_jax.analysis.perfusion import assign_tissue, perfusion_kl, terminal_end_points
@@ -137,7 +140,8 @@ def compute(size: str = "full", shared: Path = SHARED, log=print) -> dict:
     settings = (SolverSettings(steps_per_period=steps, fixed_periods=2) if small
                 else SolverSettings(steps_per_period=steps))  # fmt: skip
     conventions = ("colebank2021",) if small else ("colebank2021", "consistent")
-    scenarios = ("normotensive", "a") if small else SCENARIOS
+    if scenarios is None:
+        scenarios = ("normotensive", "a") if small else SCENARIOS
     run = jax.jit(lambda m: simulate(m, settings=settings))
     assignment = assign_tissue(lungs, terminal_end_points(geo))
     res: dict = {"size": size, "steps_per_period": steps, "settings": repr(settings),
@@ -157,7 +161,7 @@ def compute(size: str = "full", shared: Path = SHARED, log=print) -> dict:
         for name in scenarios:
             f = np.asarray(rc[name]["terminal_q"])
             rc[name]["kl"] = float(perfusion_kl(f0 / f0.sum(), f / f.sum(), assignment))
-        if not small:  # Fig. 2 end points: all rings 0 → 0.9 (no webs), webs 1.5 → 0.003
+        if not small and "a" in scenarios:  # Fig. 2 end points: all rings 0 → 0.9 (no webs), webs 1.5 → 0.003
             for kind, vals in (("ring", [0.0, 0.9]), ("web", [1.5, 0.003])):
                 sub = tuple(x for x in lesions if x.kind == kind)
                 cm = scenario("a", base, sub, inflow=inflow, steps_per_period=steps,
@@ -210,6 +214,8 @@ def reference_solver_values(shared: Path = SHARED) -> dict:
             rows = list(csv.DictReader(open(ffr_file)))
             for k in ("ring", "web"):
                 f = np.array([float(x["FFR_local"]) for x in rows if x["type"] == k])
+                if not f.size:
+                    continue
                 row |= {f"{k}_ffr_mean": float(f.mean()), f"{k}_ffr_min": float(f.min()),
                         f"{k}_ffr_max": float(f.max())}  # fmt: skip
         out[name] = row
@@ -297,12 +303,15 @@ def render(res: dict) -> str:
         "## Known discrepancies",
         "",
         "- **Case (a).** The paper prints 22.5 mmHg; the authors' driver, run unmodified, "
-        "gives 19.49 mmHg for its scenario 2 (`reference/README.md`). This library "
+        f"gives {_fmt(sol.get('a', {}).get('mpa_mean'), 2)} mmHg for its scenario 2 "
+        "(`reference/README.md`). This library "
         "reproduces the driver's number in the reference convention; the paper's case-a "
         "figures (Table 4 row, FFR statistics) come from a run that is not reproducible "
         "from the published inputs.",
         "- **Table 4, RPA.** The normotensive RPA value 0.89 is not reproduced by the "
-        "authors' WIA definition (0.696 on the reference waveforms) nor by any other "
+        "authors' WIA definition "
+        f"({_fmt(sol.get('normotensive', {}).get('r_rpa'), 3)} on the reference waveforms) "
+        "nor by any other "
         "definition tried (DESIGN.md §7); MPA and LPA agree to two decimals.",
         "- **KL.** The paper's KL values (3.05 → 2.95 for case d) are not reproduced by "
         "any definition tried on the reference outputs; ours is D(normotensive ‖ case) "
