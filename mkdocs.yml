@@ -34,6 +34,7 @@ plugins:
             separate_signature: true
 nav:
   - Home: index.md
+  - Reproducing Colebank 2021: reproduction.md
   - Network and topology: network.md
   - Default case: default_case.md
   - Readers and writers: readers.md

@@ -13,9 +13,11 @@ run of `--grad-periods` fixed periods (checkpointed) with the fast outlet: (a) w
 the wall stiffness Eh/r0 of every vessel and the outlet's direct terms and residues,
 (b) end to end w.r.t. (k3^la, Z_trm, k3^sa) through the tree impedance and the fit.
 
-Each timed run is repeated (`--repeat`, after the compile) and the best time is kept;
-the load average of the machine is recorded next to each result (other processes on
-a shared machine slow everything down).
+Each timed run is repeated (`--repeat`, after the compile) and the best time is kept,
+as wall-clock and as this process's CPU time (less sensitive to other processes on a
+shared machine; XLA runs these small kernels on one thread); the load average is
+recorded next to each result. Each forward configuration also times a warm start
+(`simulate(..., initial=sol.final_state)`) continuing its converged run.
 
 Usage:
     python benchmarks/simulate.py [--shared ../shared] [--only NAME ...] [--grad]
@@ -124,13 +126,24 @@ def run_config(name: str, shared: Path, repeat: int) -> dict:
     t0 = time.perf_counter()
     compiled = fn.lower(model).compile()
     t_compile = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sol = jax.block_until_ready(compiled(model))
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     t_run = min(times)
     periods = int(sol.periods)
+    # Warm start: continue the converged run from its final state (same compiled
+    # structure with an initial-state argument).
+    warm_fn = jax.jit(lambda m, s0: simulate(m, settings=settings, initial=s0))
+    t0 = time.perf_counter()
+    warm_c = warm_fn.lower(model, sol.final_state).compile()
+    t_compile_warm = time.perf_counter() - t0
+    t0, c0 = time.perf_counter(), time.process_time()
+    warm = jax.block_until_ready(warm_c(model, sol.final_state))
+    t_warm, c_warm = time.perf_counter() - t0, time.process_time() - c0
+    warm_diff = float(np.abs(np.asarray(warm.p_mmhg()) - np.asarray(sol.p_mmhg())).max())
     p = np.asarray(sol.p_mmhg())
     ref = np.load(shared / "reference" / "normotensive" / "all_vessels_final_period.npz")
     rp = ref["p_mmHg"].astype(float)
@@ -147,9 +160,14 @@ def run_config(name: str, shared: Path, repeat: int) -> dict:
         "compile_s": t_compile,
         "run_s": t_run,
         "run_s_all": times,
+        "run_cpu_s_all": cpu,
         "periods": periods,
         "status": int(sol.status),
         "s_per_period": t_run / periods,
+        "cpu_s_per_period": min(cpu) / periods,
+        "warm_start": {"periods": int(warm.periods), "converged": bool(warm.converged),
+                       "run_s": t_warm, "cpu_s": c_warm, "compile_s": t_compile_warm,
+                       "max_abs_diff_vs_cold_mmHg": warm_diff},
         "speedup_run_vs_reference": REFERENCE_SECONDS / t_run,
         "speedup_end_to_end_vs_reference": REFERENCE_SECONDS / (t_run + t_compile + t_outlet),
         "peak_rss_mb": peak_rss_mb(),
@@ -208,16 +226,19 @@ def run_grad(name: str, shared: Path, periods: int, repeat: int) -> dict:
     t0 = time.perf_counter()
     grad = jax.jit(jax.grad(loss)).lower(theta).compile()
     t_compile_grad = time.perf_counter() - t0
-    tf, tg = [], []
+    tf, tg, cf, cg = [], [], [], []
+    # Alternate forward and reverse runs so that both see the same machine load.
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(fwd(theta))
         tf.append(time.perf_counter() - t0)
-    rss_fwd = peak_rss_mb()
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+        cf.append(time.process_time() - c0)
+        if not tg:
+            rss_fwd = peak_rss_mb()
+        t0, c0 = time.perf_counter(), time.process_time()
         g = jax.block_until_ready(grad(theta))
         tg.append(time.perf_counter() - t0)
+        cg.append(time.process_time() - c0)
     finite = all(bool(jnp.all(jnp.isfinite(jnp.abs(x)))) for x in jax.tree_util.tree_leaves(g))
     return {
         "config": name,
@@ -227,6 +248,9 @@ def run_grad(name: str, shared: Path, periods: int, repeat: int) -> dict:
         "forward_s_all": tf,
         "grad_s_all": tg,
         "ratio": min(tg) / min(tf),
+        "forward_cpu_s_all": cf,
+        "grad_cpu_s_all": cg,
+        "ratio_cpu": min(cg) / min(cf),
         "compile_grad_s": t_compile_grad,
         "peak_rss_mb_after_forward": rss_fwd,
         "peak_rss_mb": peak_rss_mb(),

@@ -49,7 +49,15 @@ from .inflow import Inflow, InflowError, parametric_inflow, read_inflow  # noqa:
 from .model import Model, reference_model, tree_outlet  # noqa: E402
 from .network import Network, NetworkError, Topology  # noqa: E402
 from .outlets import Outlet, Resistance, TreeConvolution, TreePoles, Windkessel  # noqa: E402
-from .solver import Solution, SolverSettings, Stats, Status, check_model, simulate  # noqa: E402
+from .solver import (  # noqa: E402
+    Solution,
+    SolverSettings,
+    SolverState,
+    Stats,
+    Status,
+    check_model,
+    simulate,
+)
 from .tree import StructuredTree, admittance_kernel, root_impedance  # noqa: E402
 from .wall import StiffnessLaw  # noqa: E402
 
@@ -70,6 +78,7 @@ __all__ = [
     "Resistance",
     "Solution",
     "SolverSettings",
+    "SolverState",
     "Stats",
     "Status",
     "StiffnessLaw",

@@ -13,7 +13,10 @@ from collections.abc import Sequence
 
 from .commands._common import CommandError
 
-COMMANDS = ("simulate", "sweep", "network", "tree", "export", "report")
+COMMANDS = (
+    "simulate", "sweep", "bpa", "sensitivity", "select", "infer", "network", "tree", "export",
+    "report",
+)
 """Sub-command modules under `cte_jax.commands`, in the order `--help` lists them."""
 
 

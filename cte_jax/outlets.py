@@ -363,7 +363,19 @@ class TreePoles(Outlet):
         # Real and imaginary parts once per run: the step works in real arithmetic
         # (complex arithmetic in XLA's CPU loops is several times slower).
         a, c, g = self.poles, self.residues, 2.0 * self.correction
-        return tuple(f(x) for x in (a, c, g) for f in (jnp.real, jnp.imag))
+        parts = tuple(f(x) for x in (a, c, g) for f in (jnp.real, jnp.imag))
+        # (cos, sin) of θ_j·m for every phase m = level mod K, m = 0 … K−1: a table
+        # lookup per step instead of integer phase arithmetic and 2J transcendentals.
+        return parts + self._phase_table()
+
+    def _phase_table(self) -> tuple[Array, Array]:
+        """(cos, sin) of θ_j·m, shape [K, J], by exact integer arithmetic on j·m mod K."""
+        k = self.n_steps
+        j = np.arange(1, self.n_corrected + 1, dtype=np.int64)
+        m = np.arange(k, dtype=np.int64)
+        idx = jnp.asarray(np.mod(m[:, None] * j[None, :], k).astype(float))
+        ang = (2.0 * jnp.pi / k) * idx
+        return jnp.cos(ang), jnp.sin(ang)
 
     def init_state(self, p_init, steps_per_period, block):
         t, j = self.n_outlets, self.n_corrected
@@ -372,32 +384,31 @@ class TreePoles(Outlet):
         # (Re s, Im s, Re acc, Im acc, Re W, Im W), W_j = 2 ΔY_j P̂_j of the last period.
         return jnp.zeros(()), (s, s, acc, acc, acc, acc)
 
-    def _phase(self, level: Array) -> tuple[Array, Array]:
-        """(cos, sin) of θ_j·level, j = 1 … J, by exact integer arithmetic on level mod K."""
-        k = self.n_steps
-        j = jnp.arange(1, self.n_corrected + 1, dtype=jnp.int64)
-        idx = jnp.mod(j * jnp.mod(level, k), k).astype(float)
-        ang = (2.0 * jnp.pi / k) * idx
-        return jnp.cos(ang), jnp.sin(ang)
+    def _phase(self, const: Any, level: Array) -> tuple[Array, Array]:
+        """(cos, sin) of θ_j·level, j = 1 … J (rows of the table of `prepare`)."""
+        cos_t, sin_t = const[6], const[7]
+        m = jnp.mod(level, self.n_steps)
+        return (jax.lax.dynamic_index_in_dim(cos_t, m, keepdims=False),
+                jax.lax.dynamic_index_in_dim(sin_t, m, keepdims=False))  # fmt: skip
 
     def affine(self, const, ctx, sstate, step, dt):
         sr, _, _, _, wr, wi = sstate
         hist = jnp.sum(sr, axis=1)
         if self.n_corrected:
-            cos, sin = self._phase(step + 1)
+            cos, sin = self._phase(const, step + 1)
             hist = hist + jnp.sum(wr * cos[None, :] - wi * sin[None, :], axis=1)
         if self.warmup:
             hist = jnp.where(step * dt > self.period * (1.0 + 1e-12), hist, 0.0)
         return self.direct, hist
 
     def update(self, const, ctx, sstate, p_new, q_new, step, dt):
-        ar, ai, cr, ci, gr, gi = const
+        ar, ai, cr, ci, gr, gi = const[:6]
         sr, si, accr, acci, wr, wi = sstate
         p = p_new[:, None]
         sr, si = ar * sr - ai * si + cr * p, ar * si + ai * sr + ci * p
         if self.n_corrected:
             level = step + 1
-            cos, sin = self._phase(level)
+            cos, sin = self._phase(const, level)
             accr = accr + p * cos[None, :]
             acci = acci - p * sin[None, :]
             done = jnp.mod(level, self.n_steps) == 0

@@ -152,6 +152,49 @@ class Stats(eqx.Module):
     failed_step: Int[Array, ""]
 
 
+class SolverState(eqx.Module):
+    """Solver state at a period boundary: the warm start of [`simulate`][cte_jax.simulate].
+
+    Returned as `Solution.final_state` (the state after the last simulated period) and
+    accepted as `simulate(..., initial=...)`, which then continues from it instead of
+    the rest state (A = A0, q = 0). All leaves are arrays with shapes fixed by the
+    network, the outlet, the lesion sites and the settings, so a state can be passed
+    through `jit`, batched with `vmap` (one state per member) and differentiated
+    through (the integer `step` aside).
+
+    Attributes:
+        q: Flow at every grid point (ml/s), packed layout, shape [N].
+        area: Area at every grid point (cm²), shape [N].
+        outlet: The outlet's step state (e.g. the pole states of
+            [`TreePoles`][cte_jax.outlets.TreePoles]).
+        outlet_block: The outlet's block state (e.g. the pressure history of
+            [`TreeConvolution`][cte_jax.outlets.TreeConvolution]).
+        junction_p: Junction pressures P^{n+1} (elastic, dyn/cm²) per junction group
+            (the next step's Newton guess).
+        junction_ph: Junction pressures P^{n+½} per group.
+        junction_q: Parent flows (Q, Q½) of lesion junctions per group, [2, J] each.
+        step: Time level n (a multiple of steps_per_period: the state is at a period
+            boundary, so the inflow phase, the outlet's phase and its warm-up flag carry
+            on consistently).
+        p_inlet_mmhg: Root-inlet pressure samples of the last period (mmHg, without
+            the print offset), shape [samples_per_period]: the continued run's first
+            period is compared with it in the convergence test.
+        layout: Static signature of the packed layout (grid size, junction groups,
+            lesion sites) the state belongs to.
+    """
+
+    q: Float[Array, " N"]
+    area: Float[Array, " N"]
+    outlet: Any
+    outlet_block: Any
+    junction_p: tuple[Array, ...]
+    junction_ph: tuple[Array, ...]
+    junction_q: tuple[Array, ...]
+    step: Int[Array, ""]
+    p_inlet_mmhg: Float[Array, " S"]
+    layout: tuple[Any, ...] = eqx.field(static=True, default=())
+
+
 class Solution(eqx.Module):
     """Result of [`simulate`][cte_jax.simulate] (cgs units).
 
@@ -167,6 +210,8 @@ class Solution(eqx.Module):
         converged: The convergence test passed.
         status: A [`Status`][cte_jax.Status] code (int).
         stats: [`Stats`][cte_jax.Stats].
+        final_state: [`SolverState`][cte_jax.solver.SolverState] after the last period (pass it
+            as `simulate(..., initial=...)` to continue the run).
         pressure_offset_mmhg: Print offset of the convention (static).
     """
 
@@ -181,6 +226,7 @@ class Solution(eqx.Module):
     converged: Array
     status: Int[Array, ""]
     stats: Stats
+    final_state: SolverState
     pressure_offset_mmhg: float = eqx.field(static=True, default=0.0)
 
     def p_mmhg(self) -> Float[Array, "S 3 V"]:
@@ -421,6 +467,19 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     half_left = jnp.asarray(lay.half_left)
     interior = jnp.asarray(lay.interior)
     ihr = jnp.asarray(lay.interior_hr)
+    thi = thn[interior]
+
+    # Loop-invariant coefficients of the flux on all nodes / half points, computed once
+    # per run: B(A) = kb·A^{3/2} − kb0 with kb = (4/9)(Eh/r0)/(ρ√A0), kb0 = (4/9)(Eh/r0)A0/ρ
+    # (the step is bound by the divisions and square roots over the ~3400 points).
+    def flux_coef(a0, ehr):
+        k = (4.0 / 9.0) * ehr / rho
+        return k / jnp.sqrt(a0), k * a0
+
+    kbn, kb0n = flux_coef(a0n, ehrn)
+    kbh, kb0h = flux_coef(a0h, ehrh)
+    # Wave speed c = √(kc √A), kc = (2/3)(Eh/r0)/(ρ√A0) (the CFL check).
+    kcn = (2.0 / 3.0) * ehrn / (rho * jnp.sqrt(a0n))
     root = lay.root
     f_in = int(lay.first[root])
     h_in = f_in - root
@@ -463,9 +522,6 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         i0 = jnp.mod(i0, k_in)
         return (1.0 - w) * samples[i0] + w * samples[jnp.mod(i0 + 1, k_in)]
 
-    def bflux(a, a0, ehr):
-        return (4.0 / 9.0) * ehr / rho * (a * jnp.sqrt(a) / jnp.sqrt(a0) - a0)
-
     def source(q, a, fv, fb):
         return -(fv + fb * jnp.sqrt(a)) * q / a
 
@@ -475,20 +531,23 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     def wave(a, a0, ehr):
         return jnp.sqrt((2.0 / 3.0) * ehr / rho * jnp.sqrt(a / a0))
 
+    def flux(q, a, kb, kb0, fv, fb):
+        """Momentum flux q²/A + B(A) and source S (one division, one square root)."""
+        sa = jnp.sqrt(a)
+        u = q / a
+        return q * u + (kb * a * sa - kb0), -(fv + fb * sa) * u
+
     def step(st: _State, ctx: Any) -> _State:
         n = st.step
         qo, ao = st.q, st.a
-        r2 = qo * qo / ao + bflux(ao, a0n, ehrn)
-        s2 = source(qo, ao, fvn, fbn)
+        r2, s2 = flux(qo, ao, kbn, kb0n, fvn, fbn)
         # Half step at i+½ (pairs within vessels only).
         il, ir = half_left, half_left + 1
         ah = 0.5 * (ao[il] + ao[ir]) - 0.5 * thh * (qo[ir] - qo[il])
         qh = 0.5 * (qo[il] + qo[ir]) - 0.5 * thh * (r2[ir] - r2[il]) + 0.25 * dt * (s2[il] + s2[ir])
-        r2h = qh * qh / ah + bflux(ah, a0h, ehrh)
-        s2h = source(qh, ah, fvh, fbh)
+        r2h, s2h = flux(qh, ah, kbh, kb0h, fvh, fbh)
         # Full step at interior points.
         hr, hl = ihr, ihr - 1
-        thi = thn[interior]
         a_int = ao[interior] - thi * (qh[hr] - qh[hl])
         q_int = qo[interior] - thi * (r2h[hr] - r2h[hl]) + 0.5 * dt * (s2h[hr] + s2h[hl])
         an = ao.at[interior].set(a_int)
@@ -558,11 +617,16 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         qn = qn.at[t_last].set(q_out)
         out_new = outlet.update(oconst, ctx, st.outlet, p_out, q_out, n, dt)
         # Run-time checks, first failure wins; a failed state stays frozen.
-        finite = jnp.all(jnp.isfinite(qn)) & jnp.all(jnp.isfinite(an))
-        positive = jnp.all(an > 0)
-        a_safe = jnp.where(an > 0, an, a0n)
-        cfl = jnp.max((jnp.abs(qn / a_safe) + wave(a_safe, a0n, ehrn)) * thn)
-        cfl = jnp.where(finite, cfl, 0.0)
+        # One reduction for all three node checks: the Courant number where the node
+        # is finite with A > 0, else a marker (1e300: A ≤ 0, inf: non-finite).
+        fin_i = jnp.isfinite(qn) & jnp.isfinite(an)
+        pos_i = an > 0
+        a_safe = jnp.where(pos_i, an, a0n)
+        cfl_i = (jnp.abs(qn / a_safe) + jnp.sqrt(kcn * jnp.sqrt(a_safe))) * thn
+        worst = jnp.max(jnp.where(fin_i, jnp.where(pos_i, cfl_i, 1e300), jnp.inf))
+        finite = worst < jnp.inf
+        positive = worst < 1e300
+        cfl = jnp.where(positive, worst, 0.0)
         newton_bad = (jres > settings.newton_rtol * q_scale) | (ores > settings.newton_rtol)
         newton_bad = newton_bad | ~jnp.isfinite(jres) | ~jnp.isfinite(ores)
         code = jnp.where(
@@ -591,9 +655,10 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
             step=n + 1,
             status=jnp.where(was_ok, code, st.status),
             failed_step=jnp.where(was_ok & (code != Status.OK), n + 1, st.failed_step),
-            max_jres=jnp.where(now_ok, jnp.maximum(st.max_jres, jres), st.max_jres),
-            max_ores=jnp.where(now_ok, jnp.maximum(st.max_ores, ores), st.max_ores),
-            max_cfl=jnp.where(now_ok, jnp.maximum(st.max_cfl, cfl), st.max_cfl),
+            # The failing step's values are kept too: they say why it failed.
+            max_jres=jnp.where(was_ok, jnp.maximum(st.max_jres, jres), st.max_jres),
+            max_ores=jnp.where(was_ok, jnp.maximum(st.max_ores, ores), st.max_ores),
+            max_cfl=jnp.where(was_ok, jnp.maximum(st.max_cfl, cfl), st.max_cfl),
         )
         frozen = jax.tree_util.tree_map(
             lambda a, b: jnp.where(now_ok, a, b),
@@ -678,22 +743,89 @@ def _period_runner(model: Model, settings: SolverSettings, lay: _Layout):
     return period_fn, init, inlet_p_mmhg, dt
 
 
-def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solution:
+def _layout_key(lay: _Layout) -> tuple[Any, ...]:
+    """Static signature of a layout (a warm-start state must have the same)."""
+    groups = tuple((g.kind, g.nodes.shape) for g in lay.groups)
+    return (lay.n_nodes, groups, lay.rings, lay.webs)
+
+
+def _warm_state(st0: _State, initial: SolverState, key: tuple[Any, ...]) -> _State:
+    """The rest state `st0` with the fields of a previous run's final state."""
+    if initial.layout != key:
+        raise ValueError(
+            f"the initial state belongs to another layout (grid points, junction groups, "
+            f"lesion sites) {initial.layout} than this model's {key}"
+        )
+    want = (st0.q, st0.a, st0.outlet, st0.outlet_block, st0.jp, st0.jph, st0.jq)
+    got = (
+        initial.q, initial.area, initial.outlet, initial.outlet_block,
+        initial.junction_p, initial.junction_ph, initial.junction_q,
+    )  # fmt: skip
+    names = ("q", "area", "outlet", "outlet_block", "junction_p", "junction_ph", "junction_q")
+    for name, w, g in zip(names, want, got, strict=True):
+        sw, sg = jax.tree_util.tree_structure(w), jax.tree_util.tree_structure(g)
+        shapes_w = [jnp.shape(x) for x in jax.tree_util.tree_leaves(w)]
+        shapes_g = [jnp.shape(x) for x in jax.tree_util.tree_leaves(g)]
+        if sw != sg or shapes_w != shapes_g:
+            raise ValueError(
+                f"initial state field {name!r} has structure/shapes {sg} {shapes_g} but this "
+                f"model and settings need {sw} {shapes_w} (the initial state must come from "
+                "a run of a model with the same network, outlet kind, lesion sites and "
+                "steps/samples per period)"
+            )
+    q, a, out, blk, jp, jph, jq = jax.tree_util.tree_map(
+        lambda w, g: jnp.asarray(g, dtype=jnp.result_type(w)), want, got
+    )
+    return _State(
+        q=q,
+        a=a,
+        outlet=out,
+        outlet_block=blk,
+        jp=jp,
+        jph=jph,
+        jq=jq,
+        step=jnp.asarray(initial.step, dtype=st0.step.dtype),
+        status=st0.status,
+        failed_step=st0.failed_step,
+        max_jres=st0.max_jres,
+        max_ores=st0.max_ores,
+        max_cfl=st0.max_cfl,
+    )
+
+
+def simulate(
+    model: Model,
+    *,
+    settings: SolverSettings | None = None,
+    initial: SolverState | None = None,
+) -> Solution:
     """Simulate the network to periodic steady state (pure; jit/vmap/grad-able).
 
     Arguments:
         model: The [`Model`][cte_jax.Model].
         settings: Static [`SolverSettings`][cte_jax.SolverSettings] (default: the
             reference's dt = T/16384, 1024 samples, convergence loop).
+        initial: Warm start: a [`SolverState`][cte_jax.solver.SolverState] (the
+            `final_state` of a previous run, e.g. of a slightly different model with
+            the same network, outlet kind, lesion sites and settings) to continue from
+            instead of the rest state. The time level, hence the inflow and outlet
+            phase, continues from `initial.step` (a period boundary), and the first
+            period already enters the convergence test against
+            `initial.p_inlet_mmhg`: continuing a converged run converges after one
+            period and reports the second. A pytree argument: traced under `jit`,
+            batched under `vmap`; its shapes are checked (ValueError) at trace time.
 
     Returns:
         A [`Solution`][cte_jax.Solution]. Failures at run time (CFL, non-finite,
         negative area, Newton residual) are reported in `status`, never raised; the
-        state is frozen at the last good step so all values stay finite.
+        state is frozen at the last good step so all values stay finite. `t` is
+        absolute (counted from the cold start) and `stats.steps`,
+        `stats.failed_step` count the steps of this run.
 
     Raises:
         ValueError: from [`check_model`][cte_jax.check_model] when the model is
-            concrete (not traced): CFL at rest, outlet/inflow mismatch, bad values.
+            concrete (not traced): CFL at rest, outlet/inflow mismatch, bad values;
+            an `initial` state whose structure or shapes do not fit the model.
     """
     settings = settings or SolverSettings()
     if _is_concrete(model):
@@ -703,6 +835,20 @@ def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solutio
     s_per = settings.samples_per_period
     v = model.n_vessels
     st0 = init()
+    prev0 = jnp.zeros(s_per)
+    # The first period that enters the convergence test (1-based): the second of a
+    # cold run, the first of a warm one (compared with the initial state's period).
+    k_first = 2
+    if initial is not None:
+        st0 = _warm_state(st0, initial, _layout_key(lay))
+        if jnp.shape(initial.p_inlet_mmhg) != (s_per,):
+            raise ValueError(
+                f"initial.p_inlet_mmhg has shape {jnp.shape(initial.p_inlet_mmhg)}, expected "
+                f"({s_per},) (samples_per_period of these settings)"
+            )
+        prev0 = jnp.asarray(initial.p_inlet_mmhg, dtype=float)
+        k_first = 1
+    step0 = st0.step
     rec0 = (jnp.zeros((s_per, 3, v)),) * 3
     progress = settings.progress
 
@@ -716,12 +862,12 @@ def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solutio
             st, prev, _, k, _sse = carry
             st, rec = period_fn(st)
             pin = inlet_p(rec)
-            sse = jnp.where(k >= 1, jnp.sum((pin - prev) ** 2), jnp.inf)
+            sse = jnp.where(k + 1 >= k_first, jnp.sum((pin - prev) ** 2), jnp.inf)
             report(k + 1, sse)
             return (st, pin, rec, k + 1, sse), None
 
-        carry0 = (st0, jnp.zeros(s_per), rec0, jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf))
-        (st, _, rec, periods, sse), _ = jax.lax.scan(
+        carry0 = (st0, prev0, rec0, jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf))
+        (st, pin, rec, periods, sse), _ = jax.lax.scan(
             body, carry0, None, length=settings.fixed_periods
         )
         converged = sse < settings.tol_mmhg2
@@ -735,9 +881,9 @@ def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solutio
             st, rec = period_fn(st)
             pin = inlet_p(rec)
             k = k + 1
-            sse = jnp.where(k >= 2, jnp.sum((pin - prev) ** 2), jnp.inf)
+            sse = jnp.where(k >= k_first, jnp.sum((pin - prev) ** 2), jnp.inf)
             report(k, sse)
-            hit = (k >= 2) & (sse < settings.tol_mmhg2)
+            hit = (k >= k_first) & (sse < settings.tol_mmhg2)
             failed = st.status != Status.OK
             finished = triggered | failed
             new_trig = triggered | hit | (k >= settings.max_periods)
@@ -746,7 +892,7 @@ def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solutio
 
         carry0 = (
             st0,
-            jnp.zeros(s_per),
+            prev0,
             rec0,
             jnp.zeros((), jnp.int32),
             jnp.asarray(jnp.inf),
@@ -754,17 +900,30 @@ def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solutio
             jnp.asarray(False),
             jnp.asarray(False),
         )
-        st, _, rec, periods, sse, _, _, converged = jax.lax.while_loop(cond, body, carry0)
+        st, pin, rec, periods, sse, _, _, converged = jax.lax.while_loop(cond, body, carry0)
     p, q, a = rec
     per = model.inflow.period
-    t = (periods - 1) * per + (jnp.arange(s_per) + 1) * (per / s_per)
+    periods0 = step0 // settings.steps_per_period
+    t = (periods - 1 + periods0) * per + (jnp.arange(s_per) + 1) * (per / s_per)
     stats = Stats(
         max_junction_residual=st.max_jres,
         max_outlet_residual=st.max_ores,
         max_cfl=st.max_cfl,
         last_sse_mmhg2=sse,
-        steps=st.step,
-        failed_step=st.failed_step,
+        steps=st.step - step0,
+        failed_step=jnp.where(st.failed_step >= 0, st.failed_step - step0, st.failed_step),
+    )
+    final = SolverState(
+        q=st.q,
+        area=st.a,
+        outlet=st.outlet,
+        outlet_block=st.outlet_block,
+        junction_p=st.jp,
+        junction_ph=st.jph,
+        junction_q=st.jq,
+        step=st.step,
+        p_inlet_mmhg=pin,
+        layout=_layout_key(lay),
     )
     return Solution(
         t=t,
@@ -778,6 +937,7 @@ def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solutio
         converged=converged,
         status=st.status,
         stats=stats,
+        final_state=final,
         pressure_offset_mmhg=model.convention.pressure_offset_mmhg,
     )
 
@@ -785,6 +945,7 @@ def simulate(model: Model, *, settings: SolverSettings | None = None) -> Solutio
 __all__ = [
     "Solution",
     "SolverSettings",
+    "SolverState",
     "Stats",
     "Status",
     "check_model",

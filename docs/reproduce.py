@@ -108,6 +108,7 @@ def _metrics(cm, sol, conv) -> dict:
         "lpa_split": float(q[:, 1, 1].mean() / q[:, 1, 0].mean()),
         "r_mpa": float(r[0]), "r_lpa": float(r[1]), "r_rpa": float(r[2]),
         "periods": int(sol.periods), "status": int(sol.status),
+        "converged": bool(sol.converged),
     }  # fmt: skip
     if cm.case.lesions:
         ffr = np.asarray(cm.lesion_ffr(sol))
@@ -257,6 +258,45 @@ def _fmt(x, digits: int) -> str:
     return f"{x:.{digits}f}" if digits else f"{int(x)}"
 
 
+def _run_note(run: dict) -> str:
+    """'' for a converged successful run, else what went wrong."""
+    from cte_jax.solver import Status
+
+    if not run or "status" not in run:
+        return ""
+    if run["status"] != 0:
+        return (f"failed with status {Status(run['status']).name.lower()} in period "
+                f"{run['periods']} (no values reported)")  # fmt: skip
+    if not run.get("converged", True):
+        return f"not converged after {run['periods']} periods (values of the last period)"
+    return ""
+
+
+def _case_b_note(ref: dict) -> str:
+    """The paper's case-(a) FFR statistics set against this library's case (b)."""
+    b = ref.get("b", {})
+    keys = ("ring_ffr_mean", "ring_ffr_min", "ring_ffr_max", "web_ffr_mean", "web_ffr_min",
+            "web_ffr_max")  # fmt: skip
+    if b.get("status", 1) != 0 or any(k not in b for k in keys):
+        return ""
+    worst = max(abs(PAPER[(k, "a")][0] - b[k]) for k in keys if k != "web_ffr_max")
+    return (
+        " The FFR statistics the paper prints for case (a) — ring mean 0.33, range "
+        "[0.16, 0.95]; web mean 0.95, range [0.88, 0.94] — match this library's case (b) "
+        f"in the reference convention (ring {b['ring_ffr_mean']:.3f} "
+        f"[{b['ring_ffr_min']:.3f}, {b['ring_ffr_max']:.3f}], web {b['web_ffr_mean']:.3f} "
+        f"[{b['web_ffr_min']:.3f}, {b['web_ffr_max']:.3f}]) to {worst:.3f}, except the "
+        "printed web maximum, which lies below the printed web mean; case (a) itself "
+        "gives much lower FFRs."
+    )
+
+
+def _cell(run: dict, value, digits: int) -> str:
+    if run.get("status", 0) != 0:
+        return "failed"
+    return _fmt(value, digits)
+
+
 def render(res: dict) -> str:
     """The Markdown page for a results dictionary from `compute`."""
     convs = res["conventions"]
@@ -292,12 +332,18 @@ def render(res: dict) -> str:
         rows = ROWS + (SWEEP_ROWS if name == "a" else ())
         for label, key, digits in rows:
             paper = PAPER.get((key, name))
-            vals = [ref.get(name, {}).get(key), sol.get(name, {}).get(key),
-                    cons.get(name, {}).get(key)]  # fmt: skip
+            runs = [ref.get(name, {}), sol.get(name, {}), cons.get(name, {})]
+            vals = [r.get(key) for r in runs]
             if paper is None and all(v is None for v in vals):
                 continue
             p = f"{paper[0]:g} ({paper[1]})" if paper else "–"
-            lines.append(f"| {label} | {p} | " + " | ".join(_fmt(v, digits) for v in vals) + " |")
+            cells = [_cell(r, v, digits) for r, v in zip(runs, vals, strict=True)]
+            lines.append(f"| {label} | {p} | " + " | ".join(cells) + " |")
+        notes = [f"{label}: {_run_note(r)}" for label, r in
+                 (("colebank2021", ref.get(name, {})), ("consistent", cons.get(name, {})))
+                 if _run_note(r)]  # fmt: skip
+        if notes:
+            lines += ["", "Run status — " + "; ".join(notes) + "."]
         lines.append("")
     lines += [
         "## Known discrepancies",
@@ -307,7 +353,7 @@ def render(res: dict) -> str:
         "(`reference/README.md`). This library "
         "reproduces the driver's number in the reference convention; the paper's case-a "
         "figures (Table 4 row, FFR statistics) come from a run that is not reproducible "
-        "from the published inputs.",
+        "from the published inputs." + _case_b_note(ref),
         "- **Table 4, RPA.** The normotensive RPA value 0.89 is not reproduced by the "
         "authors' WIA definition "
         f"({_fmt(sol.get('normotensive', {}).get('r_rpa'), 3)} on the reference waveforms) "

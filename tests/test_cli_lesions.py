@@ -12,6 +12,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 
 from cte_jax.case_model import default_lesions
 from cte_jax.cli import main
@@ -69,6 +70,8 @@ def test_scenario_option_errors(capsys, tmp_path):
     assert code == 1 and "severities" in err
 
 
+@pytest.mark.slow  # two batches on the built-in network (~1.5 min); lesion_sweep itself
+# is checked in the default suite (test_lesion_solver.py)
 def test_sweep_builtin_one_batch_per_kind(capsys, tmp_path):
     out = tmp_path / "sw"
     code, _, err = run_cli(capsys, "sweep", "--severities", "0,0.9", "--k-perm", "1.5,0.003",

@@ -15,9 +15,16 @@ from pathlib import Path
 import pytest
 
 EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("[0-9][0-9]_*.py"))
+# Reverse-mode compiles through the solver take minutes on a 2-core machine: these
+# notebooks run in the slow suite.
+SLOW = {"04_gradients_and_selection", "05_inference"}
 
 
-@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path",
+    [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW else p for p in EXAMPLES],
+    ids=lambda p: p.stem,
+)
 def test_example_runs_at_small_size(path, tmp_path):
     env = dict(os.environ, CTE_JAX_EXAMPLE_SIZE="small", CTE_JAX_EXAMPLE_OUT=str(tmp_path),
                MPLBACKEND="Agg")  # fmt: skip

@@ -8,10 +8,12 @@ Solver-independent infrastructure of the virtual BPA study (Colebank et al. 2021
 - [`cte_jax.treatment.search`][cte_jax.treatment.search]: chunked, resumable,
   device-sharded evaluation of any batched metric function over those weights;
 - [`cte_jax.treatment.ranking`][cte_jax.treatment.ranking]: Pareto front and weighted
-  score of the changes in mean MPA pressure, MPA reflection and perfusion KL.
+  score of the changes in mean MPA pressure, MPA reflection and perfusion KL;
+- [`cte_jax.treatment.bpa`][cte_jax.treatment.bpa]: the physics — the treated case-(d)
+  model as a pure JAX function of the weights, and the batched metric function.
 """
 
-from . import combos, ranking, search
+from . import bpa, combos, ranking, search
 from .combos import (
     ComboError,
     combination_weights,
@@ -45,6 +47,7 @@ __all__ = [
     "SearchError",
     "SearchResult",
     "best_per_criterion",
+    "bpa",
     "combination_weights",
     "combos",
     "criterion_deltas",

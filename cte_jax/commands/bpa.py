@@ -1,0 +1,292 @@
+"""`cte-jax bpa`: the virtual BPA search (paper "BPA therapy", Fig. 9).
+
+Every k-subset of the scenario's lesions (C(20, 3) = 1140 for case d), or a given
+list, is treated ([`cte_jax.treatment.bpa`][cte_jax.treatment.bpa]) and simulated as
+batched, once-compiled chunks warm-started from the pre-treatment periodic state
+([`run_search`][cte_jax.treatment.search.run_search]: resumable, atomic chunk files,
+progress bar). Writes into `--out`:
+
+- `bpa_results.csv`: one row per treatment (lesion indices, ok, status, metrics);
+- `chunks/`, `search.json`: the resumable search state;
+- `ranking.csv`: deltas vs case d, Pareto rank, weighted score;
+- `summary.json`: baseline, best treatment per criterion and by score, the Pareto
+  set, times (total, per treatment);
+- `figures/` (Fig. 9 style, for the best treatment by score): `lesions.png` (treated
+  lesions red, untreated cyan), `perfusion.png` (pre/post maps and PDFs with the
+  normotensive one), `mpa_pressure.png`, `wia.png` (MPA/LPA/RPA, pre solid, post dotted).
+
+A search interrupted (Ctrl-C, a crash) and started again with the same arguments
+continues with the chunks not yet written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..conventions import CONVENTIONS
+from ._common import CommandError, print_json, to_jsonable
+
+NAME = "bpa"
+HELP = "virtual balloon pulmonary angioplasty: rank all k-lesion treatments of case d"
+EXAMPLE = "cte-jax bpa --scenario d --k 3 --chunk 8 --out bpa_d/"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Register the command's options."""
+    p.add_argument("--scenario", choices=("a", "b", "c", "d"), default="d",
+                   help="untreated scenario (default d, as the paper)")
+    p.add_argument("--network", metavar="DIR",
+                   help="reference (normotensive) case directory (default: the built-in network)")
+    p.add_argument("--inflow", metavar="FILE", help="inflow (required with --network)")
+    p.add_argument("--lesions", metavar="FILE",
+                   help="lesion CSV; default: the built-in lesions or lesions.csv next to --network")
+    p.add_argument("--k", type=int, default=3, help="lesions treated per treatment (default 3)")
+    p.add_argument("--combos", metavar="FILE",
+                   help="CSV of treatments (0-based lesion indices per row) instead of all k-subsets")
+    p.add_argument("--chunk", type=int, default=8,
+                   help="treatments per batched chunk (memory; default 8)")
+    p.add_argument("--dt", type=float, default=None,
+                   help="time step (s); default T/16384 (the reference)")
+    p.add_argument("--max-periods", type=int, default=10,
+                   help="cap of each treatment's warm-started convergence loop (default 10)")
+    p.add_argument("--pre-max-periods", type=int, default=20,
+                   help="cap of the untreated (pre-treatment) run's convergence loop (default 20)")
+    p.add_argument("--fixed-periods", type=int, default=None,
+                   help="run exactly this many warm-started periods per treatment instead")
+    p.add_argument("--convention", choices=sorted(CONVENTIONS), default=None,
+                   help="model convention (default: colebank2021 for a reference "
+                   "directory, consistent otherwise)")
+    p.add_argument("--outlet-mode", choices=("interpolate", "recompute"), default="interpolate",
+                   help="treated outlet trees: interpolated fits or recomputed in the batch")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.add_argument("--no-resume", action="store_true", help="start the search over")
+    p.add_argument("--out", metavar="DIR", required=True, help="output directory")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _tissue(args, base):
+    """(base network with 3D geometry or None, lung points cm or None)."""
+    if args.network is None:
+        if base.distal is None:
+            return None, None
+        from ..default_case import default_lung_points
+
+        return base, default_lung_points()
+    from ..io import attach_centerlines, read_centerlines, read_lung_points
+    from ._rundir import _near
+
+    path = Path(args.network)
+    cl, lp = _near(path, "centerlines.csv"), _near(path, "lung_points.csv")
+    if cl is None or lp is None:
+        return None, None
+    return attach_centerlines(base, read_centerlines(cl)), read_lung_points(lp)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute the command."""
+    import jax
+    import jax.numpy as jnp
+
+    from ..case_model import scenario
+    from ..solver import SolverSettings, simulate
+    from ..treatment import (
+        ComboError,
+        bpa,
+        combination_weights,
+        lesion_combinations,
+        rank_treatments,
+        read_combos_csv,
+        run_search,
+        write_ranking_csv,
+    )
+    from .simulate import _steps
+    from .sweep import _base
+
+    if args.chunk < 1:
+        raise CommandError(f"--chunk must be ≥ 1, got {args.chunk}")
+    t_start = time.perf_counter()
+    base, lesions, inflow, conv = _base(args)
+    n = len(lesions)
+    if not 1 <= args.k <= n:
+        raise CommandError(f"--k must lie in [1, {n}] for {n} lesions, got {args.k}")
+    if args.combos:
+        try:
+            combos = read_combos_csv(args.combos, n, args.k)
+        except (ComboError, ValueError, OSError) as exc:
+            raise CommandError(str(exc)) from None
+    else:
+        combos = lesion_combinations(n, args.k)
+    weights = combination_weights(combos, n)
+    steps = _steps(args, inflow.period)
+    try:
+        cm = scenario(args.scenario, base, lesions, inflow=inflow, steps_per_period=steps,
+                      convention=conv, outlet_kind="fast")
+        plan = bpa.make_plan(cm, outlet_mode=args.outlet_mode)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    conv_settings = SolverSettings(steps_per_period=steps, max_periods=args.pre_max_periods)
+    try:
+        pre = bpa.pre_treatment_state(plan, conv_settings)
+    except ValueError as exc:
+        raise CommandError(f"case {args.scenario}: {exc}") from None
+    if int(pre.status) != 0:
+        raise CommandError(f"the untreated case {args.scenario} failed (status {int(pre.status)}); "
+                           "try a smaller --dt")
+    geo, lungs = _tissue(args, base)
+    perfusion, normo = None, None
+    if lungs is not None:
+        perfusion, normo = bpa.normotensive_baseline(cm, lungs, base_network=geo,
+                                                     settings=conv_settings)
+    baseline = {k: np.asarray(v) for k, v in
+                bpa.solution_metrics(plan, plan.model, pre, perfusion=perfusion).items()}
+    if args.fixed_periods is not None:
+        settings = SolverSettings(steps_per_period=steps, fixed_periods=args.fixed_periods)
+    else:
+        settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods)
+    fn = bpa.make_batch_metrics(plan, settings, initial=pre.final_state, perfusion=perfusion)
+    t_setup = time.perf_counter() - t_start
+    out = Path(args.out)
+    res = run_search(fn, weights, chunk_size=args.chunk, out_dir=out,
+                     resume=not args.no_resume, treatments=combos)
+    criteria = ("mpap", "r_mpa", "kl") if perfusion is not None else ("mpap", "r_mpa")
+    base_vals = {c: float(baseline[c]) for c in criteria}
+    rk = rank_treatments(res.metrics, base_vals, ok=res.ok, criteria=criteria)
+    write_ranking_csv(out / "ranking.csv", rk, res.treatments)
+
+    def describe(i):
+        if i is None:
+            return None
+        row = {"treatment": int(i), "lesions": [int(x) for x in combos[i]],
+               "vessels": [base.topology.labels[lesions[int(x)].vessel] for x in combos[i]],
+               "types": [lesions[int(x)].kind for x in combos[i]]}  # fmt: skip
+        for k, v in res.metrics.items():
+            row[k] = np.asarray(v[i]).tolist()
+        return row
+
+    t_total = time.perf_counter() - t_start
+    summary = {
+        "scenario": args.scenario, "convention": conv, "steps_per_period": steps,
+        "n_lesions": n, "k": args.k, "n_treatments": int(weights.shape[0]),
+        "outlet_mode": args.outlet_mode,
+        "solver": {"max_periods": settings.max_periods, "fixed_periods": settings.fixed_periods,
+                   "warm_start": "pre-treatment periodic state"},
+        "baseline": {k: np.asarray(v).tolist() for k, v in baseline.items()},
+        "criteria": list(criteria),
+        "best": {c: describe(i) for c, i in rk.best.items()},
+        "pareto": [describe(int(i)) for i in np.flatnonzero(rk.front)],
+        "n_failed": int(np.sum(~res.ok)),
+        "search": res.stats,
+        "setup_s": t_setup,
+        "total_s": t_total,
+        "per_treatment_s": (res.stats.get("run_s", 0.0) / max(res.stats.get("chunks_computed", 0)
+                            * res.stats.get("chunk_size", 1), 1)),
+        "kl_note": None if perfusion is not None else
+        "no lung tissue / 3D geometry for this network: KL not computed",
+    }  # fmt: skip
+    best = rk.best.get("score")
+    if not args.no_figures and best is not None:
+        post_m = bpa.treated_model(plan, jnp.asarray(weights[best]))
+        post = jax.jit(lambda m: simulate(m, settings=settings, initial=pre.final_state))(post_m)
+        _figures(out, plan, pre, post, post_m, set(int(x) for x in combos[best]), cm, geo,
+                 lungs, perfusion, normo)
+    _write_atomic(out / "summary.json", __import__("json").dumps(to_jsonable(summary), indent=1))
+    if args.json:
+        print_json(summary)
+    else:
+        b = summary["best"].get("score")
+        msg = (f"{weights.shape[0]} treatments, {summary['n_failed']} failed, "
+               f"{res.stats.get('run_s', 0.0):.1f} s search (+{t_setup:.1f} s setup); ")
+        if b is not None:
+            msg += (f"best by score: lesions {b['lesions']}, mPAP {base_vals['mpap']:.2f} → "
+                    f"{b['mpap']:.2f} mmHg")
+        print(msg)
+    return 0
+
+
+def _figures(out, plan, pre, post, post_m, treated, cm, geo, lungs, perfusion, normo) -> None:
+    """Fig. 9-style figures into out/figures (atomically, as a directory)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..analysis.wia import solution_wia
+    from ..plots_analysis import plot_perfusion_maps, plot_wia
+    from ._common import atomic_output_dir
+    from ._rundir import schematic_network
+
+    case = cm.case
+    with atomic_output_dir(out / "figures") as fig_dir:
+        # treated lesions on the network
+        net = geo if geo is not None else schematic_network(case.base_network)
+        prox, dist = np.asarray(net.proximal), np.asarray(net.distal)
+        ax_xy = (0, 2) if geo is not None else (0, 1)
+        fig, ax = plt.subplots(figsize=(6, 6))
+        for v in range(net.n_vessels):
+            ax.plot([prox[v, ax_xy[0]], dist[v, ax_xy[0]]], [prox[v, ax_xy[1]], dist[v, ax_xy[1]]],
+                    color="0.6", lw=1)
+        for i, les in enumerate(case.lesions):
+            v = les.vessel
+            mid = 0.5 * (prox[v] + dist[v])
+            ax.plot(mid[ax_xy[0]], mid[ax_xy[1]], "o" if les.kind == "ring" else "s",
+                    color="red" if i in treated else "c", ms=8)
+        ax.set_title("lesions: treated (red), untreated (cyan); ring ○, web □")
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+        fig.savefig(fig_dir / "lesions.png", dpi=100)
+        plt.close(fig)
+        # MPA pressure pre/post
+        root = plan.model.network.topology.root
+        t = np.linspace(0, float(plan.model.inflow.period), pre.p.shape[0], endpoint=False)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot(t, np.asarray(pre.p_mmhg())[:, 1, root], color="red", label="pre-BPA")
+        ax.plot(t, np.asarray(post.p_mmhg())[:, 1, root], color="k", label="post-BPA")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("MPA pressure (mmHg)")
+        ax.legend()
+        fig.savefig(fig_dir / "mpa_pressure.png", dpi=100)
+        plt.close(fig)
+        # WIA pre (solid) / post (dotted)
+        topo = plan.model.network.topology
+        names = {"MPA": root}
+        for nm, dd in zip(("LPA", "RPA"), topo.daughters[root], strict=False):
+            names[nm] = dd
+        waves = {k: solution_wia(pre, plan.model.network.area0, plan.model.ehr, vessel=v,
+                                 convention=plan.model.convention) for k, v in names.items()}
+        comp = {k: solution_wia(post, post_m.network.area0, post_m.ehr, vessel=v,
+                                convention=post_m.convention) for k, v in names.items()}
+        f = plot_wia(t, waves, compare=comp, labels=("pre-BPA", "post-BPA"))
+        f.savefig(fig_dir / "wia.png", dpi=100)
+        # perfusion maps and PDFs
+        if perfusion is not None and lungs is not None:
+            from ..analysis.perfusion import (
+                assign_tissue,
+                perfusion_map,
+                perfusion_pdf,
+                terminal_end_points,
+            )
+
+            a = assign_tissue(np.asarray(lungs), terminal_end_points(geo))
+            term = list(plan.terminals)
+            maps, pdfs = {}, {"normotensive": np.asarray(perfusion.pdf)}
+            for name, sol in (("pre-BPA", pre), ("post-BPA", post)):
+                q = np.asarray(sol.q_mean)[2, term]
+                frac = q / q.sum()
+                maps[name] = np.asarray(perfusion_map(frac, a))
+                pdfs[name] = np.asarray(perfusion_pdf(frac, a, perfusion.grid))
+            stride = max(1, len(lungs) // 8000)
+            f = plot_perfusion_maps(np.asarray(lungs), maps, grid=np.asarray(perfusion.grid),
+                                    pdfs=pdfs, stride=stride)
+            f.savefig(fig_dir / "perfusion.png", dpi=100)
+    del normo

@@ -1,0 +1,276 @@
+"""`cte-jax infer`: fit model parameters to measurements by bounded least squares.
+
+[`fit`][cte_jax.treatment.inference.fit] (optimistix Levenberg–Marquardt on the
+unconstrained variables, forward-mode Jacobians through a fixed-period run) of the
+chosen parameters of a scenario model to the targets of a JSON file, with
+Gauss–Newton/Laplace uncertainty.
+
+**Targets file** (JSON):
+
+```json
+{
+  "targets": {
+    "mpap":         {"value": 38.5, "sigma": 1.0},
+    "p_sys":        {"value": 61.0, "sigma": 2.0},
+    "p_dia":        {"value": 22.0, "sigma": 2.0},
+    "lpa_fraction": {"value": 0.47, "sigma": 0.02},
+    "p_mpa":        {"value": [ ...S numbers... ], "sigma": 1.5}
+  },
+  "parameters": {
+    "z_trm[downstream]": {"initial": 5e7, "lower": 1e6, "upper": 1e10}
+  }
+}
+```
+
+`targets` names are those of
+[`TARGET_NAMES`][cte_jax.sensitivity.TARGET_NAMES]: `mpap`, `p_sys`, `p_dia` (mmHg,
+MPA mid-point), `p_mpa` (the MPA waveform in mmHg at the run's `--samples` output
+samples of the last period), `lpa_fraction` (mean LPA / (LPA + RPA) flow), `r_mpa`,
+`ffr[i]`. `sigma` > 0 is the measurement standard deviation (a scalar or, for
+`p_mpa`, one per sample). The optional `parameters` block sets a starting value
+and bounds per fitted parameter (default: the scenario's value, and
+[`default_bounds`][cte_jax.sensitivity.default_bounds]).
+
+Writes `fit.csv` (estimate, standard error, 95 % interval, start, bounds),
+`covariance.csv`, `fit.json` (the fit, the predictions and residuals per target)
+and `fit.png`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._common import CommandError, atomic_output_dir, print_json, write_json
+from .sensitivity import add_model_arguments, build_models
+
+NAME = "infer"
+HELP = "fit parameters (e.g. Z_trm and k3 per region, lesion severities) to measurements"
+EXAMPLE = ("cte-jax infer --scenario d --targets targets.json "
+           "--params z_trm,k3_sa --periods 6 --out fit/")
+
+
+def read_targets(path) -> tuple[dict, dict]:
+    """(measurements {name: (value, sigma)}, parameter options {name: dict}) of a targets file.
+
+    Raises:
+        CommandError: for an unreadable file, a missing `targets` block, or an entry
+            without `value` and `sigma`.
+    """
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except OSError as exc:
+        raise CommandError(f"{p}: cannot read targets file ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise CommandError(f"{p}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("targets"), dict) or not data["targets"]:
+        raise CommandError(f"{p}: expected an object with a non-empty 'targets' object")
+    meas = {}
+    for name, entry in data["targets"].items():
+        if not isinstance(entry, dict) or "value" not in entry or "sigma" not in entry:
+            raise CommandError(f"{p}: target {name!r} needs 'value' and 'sigma'")
+        meas[name] = (np.asarray(entry["value"], dtype=float), np.asarray(entry["sigma"], dtype=float))
+    params = data.get("parameters", {}) or {}
+    if not isinstance(params, dict):
+        raise CommandError(f"{p}: 'parameters' must be an object")
+    return meas, params
+
+
+def _names(text: str) -> tuple[str, ...]:
+    vals = tuple(x.strip() for x in text.split(",") if x.strip())
+    if not vals:
+        raise argparse.ArgumentTypeError("expected parameter names or groups")
+    return vals
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Register the command's options."""
+    add_model_arguments(p)
+    p.add_argument("--targets", required=True, metavar="FILE",
+                   help="targets JSON file (see the command's documentation)")
+    p.add_argument("--params", type=_names, required=True,
+                   help="parameters to fit: groups (severity,k_perm,k_la,k_sa,k3_sa,z_trm,"
+                   "radius) and/or names such as z_trm[downstream], severity[3]")
+    p.add_argument("--max-steps", type=int, default=64, help="Levenberg–Marquardt steps (64)")
+    p.add_argument("--known-sigma", action="store_true",
+                   help="trust the sigmas (s² = 1) instead of scaling the covariance by the "
+                   "residual variance")
+    p.add_argument("--out", metavar="DIR",
+                   help="write fit.csv, covariance.csv, fit.json, fit.png")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+
+
+def select_parameters(ps, tokens):
+    """Indices into θ of the parameters named by `tokens` (names or groups)."""
+    idx = []
+    for t in tokens:
+        if t in ps.names:
+            idx.append(ps.names.index(t))
+        elif t in ps.groups:
+            idx.extend(i for i, g in enumerate(ps.groups) if g == t)
+        else:
+            raise CommandError(f"unknown parameter {t!r}; available: {', '.join(ps.names)}")
+    return sorted(set(idx))
+
+
+def make_fit_problem(prob, idx, measurements):
+    """(residual function r(θ_sub, args), Targets, θ⁰ full) for `fit`.
+
+    The residuals are (prediction − value)/σ of the
+    [`model_predictions`][cte_jax.sensitivity.model_predictions] of one fixed-period
+    run at θ⁰ with the entries `idx` replaced by θ_sub.
+    """
+    import jax.numpy as jnp
+
+    from ..sensitivity import model_predictions
+    from ..solver import simulate
+    from ..treatment.inference import Targets
+
+    targets = Targets.from_dict(measurements)
+    theta_full = jnp.asarray(prob.parameters.theta0)
+    sel = jnp.asarray(np.asarray(idx, dtype=int))
+
+    def predictions(theta_sub):
+        m = prob.parameters.to_model(theta_full.at[sel].set(theta_sub))
+        return model_predictions(m, simulate(m, settings=prob.settings))
+
+    def residual(theta_sub, _args):
+        return targets.residuals(predictions(theta_sub))
+
+    return residual, targets, predictions
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute the command."""
+    import jax.numpy as jnp
+
+    from ..sensitivity import (
+        GROUPS,
+        TARGET_NAMES,
+        SensitivityProblem,
+        case_parameters,
+        default_bounds,
+    )
+    from ..treatment.inference import fit
+
+    meas, popts = read_targets(args.targets)
+    for name in meas:
+        if name not in TARGET_NAMES and not name.startswith("ffr["):
+            raise CommandError(f"unknown target {name!r}; choose from {', '.join(TARGET_NAMES)}")
+    groups = set()
+    for t in args.params:
+        g = t.split("[")[0]
+        g = {"k1_la": "k_la", "k2_la": "k_la", "k3_la": "k_la", "k1_sa": "k_sa",
+             "k2_sa": "k_sa"}.get(g, g)
+        if g not in GROUPS:
+            raise CommandError(f"unknown parameter {t!r}; groups are {', '.join(GROUPS)}")
+        groups.add(g)
+    t0 = time.perf_counter()
+    cm, _, settings, info = build_models(args, baseline=False)
+    try:
+        ps = case_parameters(cm, sorted(groups), steps_per_period=info["steps_per_period"])
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    prob = SensitivityProblem(ps, settings)
+    idx = select_parameters(ps, args.params)
+    names = [ps.names[i] for i in idx]
+    unknown = [k for k in popts if k not in names]
+    if unknown:
+        raise CommandError(f"the targets file sets parameters {unknown} that are not fitted "
+                           f"({', '.join(names)})")
+    theta0, lo, hi = [], [], []
+    for i in idx:
+        nm = ps.names[i]
+        opt = popts.get(nm, {})
+        start = float(opt.get("initial", ps.theta0[i]))
+        dlo, dhi = default_bounds(nm, start)
+        theta0.append(start)
+        lo.append(float(opt.get("lower", dlo)))
+        hi.append(float(opt.get("upper", dhi)))
+    residual, targets, predictions = make_fit_problem(prob, idx, meas)
+    import jax
+
+    predict = jax.jit(predictions)
+    pred0 = predict(jnp.asarray(theta0))
+    for name, (v, _) in meas.items():
+        if name not in pred0:
+            raise CommandError(f"the model has no output {name!r} (lesions: {len(ps.names)})")
+        if np.shape(pred0[name]) != v.shape:
+            raise CommandError(f"target {name!r} has shape {v.shape}, the model's "
+                               f"{np.shape(pred0[name])} (--samples sets the waveform length)")
+    t_build = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    res = fit(residual, np.asarray(theta0), bounds=(np.asarray(lo), np.asarray(hi)),
+              max_steps=int(args.max_steps), scale_covariance=not args.known_sigma)
+    t_fit = time.perf_counter() - t1
+    pred = {k: np.asarray(v) for k, v in predict(jnp.asarray(res.theta)).items()}
+    split = targets.split(res.residuals)
+    ci = res.intervals(0.95, space="unconstrained")
+    summary = dict(info)
+    summary.update({
+        "parameters": names, "estimate": res.theta, "standard_error": res.standard_errors,
+        "interval95": ci, "initial": theta0, "lower": lo, "upper": hi,
+        "at_bound": res.at_bound, "correlation": res.correlation, "cost": res.cost,
+        "residual_variance": res.residual_variance, "dof": res.dof, "rank": res.rank,
+        "condition_number": res.condition_number, "converged": res.converged,
+        "message": res.message, "steps": res.num_steps,
+        "targets": {k: {"value": meas[k][0], "sigma": meas[k][1], "model": pred[k],
+                        "residual": split[k]} for k in meas},
+        "build_time_s": t_build, "fit_time_s": t_fit,
+    })  # fmt: skip
+    with atomic_output_dir(args.out) as out:
+        if out is not None:
+            rows = ["parameter,estimate,standard_error,low95,high95,initial,lower,upper,at_bound"]
+            for k, nm in enumerate(names):
+                rows.append(",".join([nm] + [f"{x:.10g}" for x in (
+                    res.theta[k], res.standard_errors[k], ci[k, 0], ci[k, 1], theta0[k],
+                    lo[k], hi[k])] + [str(bool(res.at_bound[k])).lower()]))
+            (out / "fit.csv").write_text("\n".join(rows) + "\n")
+            cov = ["parameter," + ",".join(names)]
+            cov += [nm + "," + ",".join(f"{x:.10g}" for x in res.covariance[k])
+                    for k, nm in enumerate(names)]
+            (out / "covariance.csv").write_text("\n".join(cov) + "\n")
+            write_json(out / "fit.json", summary)
+            _figure(out / "fit.png", meas, pred)
+    if args.json:
+        print_json(summary)
+    else:
+        print(res.summary(names))
+    return 0 if res.converged else 1
+
+
+def _figure(path, meas, pred) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scal = [k for k, (v, _) in meas.items() if v.ndim == 0]
+    wave = [k for k, (v, _) in meas.items() if v.ndim > 0]
+    ncol = 1 + bool(wave)
+    fig, ax = plt.subplots(1, ncol, figsize=(5.5 * ncol, 4), squeeze=False)
+    a = ax[0, 0]
+    if scal:
+        x = np.arange(len(scal))
+        a.errorbar(x, [float(meas[k][0]) for k in scal], yerr=[2 * float(meas[k][1]) for k in scal],
+                   fmt="o", color="k", label="target ± 2σ")
+        a.plot(x, [float(pred[k]) for k in scal], "x", color="C3", ms=9, label="fit")
+        a.set_xticks(x, scal)
+        a.legend()
+    a.set_title("scalar targets")
+    if wave:
+        b = ax[0, 1]
+        for k in wave:
+            b.plot(meas[k][0], "k.", ms=3, label=f"{k} target")
+            b.plot(pred[k], color="C3", label=f"{k} fit")
+        b.set_xlabel("sample")
+        b.set_ylabel("mmHg")
+        b.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

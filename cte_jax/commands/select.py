@@ -1,0 +1,258 @@
+"""`cte-jax select`: choose k lesions to treat from gradients of the treated model.
+
+The treated patient is [`treated_model`][cte_jax.treatment.bpa.treated_model] of
+the BPA weights w ∈ [0, 1]ⁿ (DESIGN.md §6, §8); each objective evaluation is one
+fixed-period run warm-started from the untreated periodic state
+([`pre_treatment_state`][cte_jax.treatment.bpa.pre_treatment_state]). The objective
+is a weighted sum of metrics relative to the untreated case,
+
+$$J(w) = \\sum_c a_c\\, \\frac{m_c(w)}{m_c(0)},\\qquad c \\in \\{\\text{mpap}, \\text{r\\_mpa},
+\\text{kl}\\},$$
+
+(`--objective mpap=1,r_mpa=0.5`; default `mpap=1`). `--method gradient` (= `scp`) runs
+[`select_lesions`][cte_jax.treatment.select.select_lesions] (relaxation by SCP with
+cvxpy/HiGHS, rounding, gradient-informed swaps); `milp`, `greedy`, `greedy_eval`
+and `exhaustive` are the variants and baselines. `--compare-exhaustive` also
+evaluates all C(n, k) treatments and reports the rank of the selection and the
+simulations saved.
+
+Writes `selection.json` (chosen lesions, objective, counts of simulations and
+gradients, simulation equivalents, message), `trajectory.csv` (SCP iterations),
+`candidates.csv` (every 0/1 treatment simulated), with `--compare-exhaustive`
+`exhaustive.csv`, and the figure `selection.png`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from ._common import CommandError, atomic_output_dir, print_json, write_json
+from .sensitivity import add_model_arguments, build_models
+
+NAME = "select"
+HELP = "choose k lesions to treat (virtual BPA) by gradient-based optimisation"
+EXAMPLE = "cte-jax select --scenario d --k 3 --method gradient --periods 4 --out select/"
+
+METRICS = ("mpap", "r_mpa", "kl")
+"""Metrics the objective may weight."""
+
+
+def _weights(text: str) -> dict[str, float]:
+    out = {}
+    for part in text.split(","):
+        if not part.strip():
+            continue
+        name, _, val = part.partition("=")
+        name = name.strip()
+        if name not in METRICS:
+            raise argparse.ArgumentTypeError(f"unknown metric {name!r}; choose from {METRICS}")
+        try:
+            out[name] = float(val) if val.strip() else 1.0
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"bad weight in {part!r}") from None
+    if not out or all(v == 0 for v in out.values()):
+        raise argparse.ArgumentTypeError("give at least one non-zero metric weight")
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Register the command's options."""
+    add_model_arguments(p)
+    p.add_argument("--k", type=int, default=3, help="number of lesions to treat (default 3)")
+    p.add_argument("--method", default="gradient",
+                   choices=("gradient", "scp", "milp", "greedy", "greedy_eval", "exhaustive"),
+                   help="selection method (gradient = scp, the default)")
+    p.add_argument("--objective", type=_weights, default={"mpap": 1.0},
+                   help="metric weights a_c of J = Σ a_c m_c(w)/m_c(0), e.g. "
+                   "mpap=1,r_mpa=1,kl=1 (default mpap=1)")
+    p.add_argument("--gradient-cost", type=float, default=2.0,
+                   help="cost of one gradient in forward simulations, for the "
+                   "simulation-equivalent count (default 2; benchmarks/grad.py measures it)")
+    p.add_argument("--max-evaluations", type=int, default=None,
+                   help="cap on forward simulations of the selection")
+    p.add_argument("--compare-exhaustive", action="store_true",
+                   help="also evaluate all C(n, k) treatments: rank and simulations saved")
+    p.add_argument("--out", metavar="DIR",
+                   help="write selection.json, trajectory.csv, candidates.csv, selection.png")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+
+
+def treatment_objective(w, args):
+    """J(w, args) = Σ_c a_c m_c(w) / m_c(0) (module docstring); args from `objective_args`."""
+    import jax.numpy as jnp
+
+    from ..treatment.bpa import treatment_metrics
+
+    plan, settings, initial, perfusion, weights, norms = args
+    m = treatment_metrics(plan, w, settings, initial=initial, perfusion=perfusion)
+    return sum(jnp.asarray(a) * m[c] / norms[c] for c, a in weights.items())
+
+
+def objective_args(plan, settings, weights, *, perfusion=None, warm_start=True):
+    """(args of `treatment_objective`, untreated metrics) — two runs on the host.
+
+    The untreated periodic state (a convergence-loop run) is the warm start of every
+    evaluation; the untreated metrics m_c(0) (one fixed-period run from it) normalise J.
+
+    Raises:
+        ValueError: if the objective weights KL without a perfusion baseline, or the
+            untreated run fails.
+    """
+    import jax
+
+    from ..solver import Status
+    from ..treatment.bpa import pre_treatment_state, treatment_metrics
+
+    if weights.get("kl", 0.0) and perfusion is None:
+        raise ValueError("the objective weights kl, but there is no perfusion baseline")
+    initial = None
+    if warm_start:
+        pre = pre_treatment_state(plan, settings.replace(fixed_periods=None))
+        if int(pre.status) != Status.OK:
+            raise ValueError(f"the untreated run failed: {Status(int(pre.status)).name}")
+        initial = pre.final_state
+    n = plan.n_lesions
+    m0 = jax.jit(lambda w: treatment_metrics(plan, w, settings, initial=initial,
+                                             perfusion=perfusion))(np.zeros(n))
+    norms = {c: float(m0[c]) for c in weights}
+    w = {c: float(a) for c, a in weights.items() if a}
+    return (plan, settings, initial, perfusion, w, norms), {c: float(m0[c]) for c in m0
+                                                              if np.ndim(m0[c]) == 0}
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute the command."""
+    from math import comb
+
+    from ..treatment.bpa import make_plan
+    from ..treatment.select import exhaustive_search, select_lesions
+
+    t0 = time.perf_counter()
+    cm, _, settings, info = build_models(args, baseline=False)
+    n = len(cm.case.lesions)
+    if not 0 < args.k < n:
+        raise CommandError(f"--k must satisfy 0 < k < {n} (the number of lesions), got {args.k}")
+    plan = make_plan(cm)
+    perfusion = None
+    if args.objective.get("kl", 0.0):
+        if cm.case.base_network.distal is None or args.network is not None:
+            raise CommandError("kl in --objective needs lung tissue: only the built-in "
+                               "network has it")
+        from ..default_case import default_lung_points
+        from ..treatment.bpa import normotensive_baseline
+
+        perfusion, _ = normotensive_baseline(cm, default_lung_points())
+    try:
+        oargs, m0 = objective_args(plan, settings, args.objective, perfusion=perfusion)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    t_setup = time.perf_counter() - t0
+    method = "scp" if args.method == "gradient" else args.method
+    if method == "exhaustive":
+        res = exhaustive_search(treatment_objective, args.k, n, args=oargs, batch_size=32,
+                                gradient_cost=args.gradient_cost)
+    else:
+        res = select_lesions(treatment_objective, args.k, n, method=method, args=oargs,
+                             gradient_cost=args.gradient_cost,
+                             max_evaluations=args.max_evaluations)
+    labels = cm.case.base_network.topology.labels
+    chosen = [{"index": i, "type": cm.case.lesions[i].kind,
+               "vessel": labels[cm.case.lesions[i].vessel]} for i in res.indices]
+    total = comb(n, args.k)
+    summary = dict(info)
+    summary.update({
+        "k": args.k, "n": n, "method": res.method, "objective_weights": args.objective,
+        "untreated_metrics": m0, "chosen": chosen, "indices": list(res.indices),
+        "objective": res.objective, "n_objective_evals": res.n_objective_evals,
+        "n_gradient_evals": res.n_gradient_evals, "gradient_cost": res.gradient_cost,
+        "simulation_equivalents": res.simulation_equivalents,
+        "setup_simulations": 2, "n_combinations": total, "message": res.message,
+        "selection_time_s": res.wall_time_s, "setup_time_s": t_setup,
+        "relaxed_w": res.w_relaxed, "relaxed_objective": res.relaxed_objective,
+    })  # fmt: skip
+    exh = None
+    if args.compare_exhaustive and method != "exhaustive":
+        exh = exhaustive_search(treatment_objective, args.k, n, args=oargs, batch_size=32)
+        summary.update(comparison(res, exh))
+    with atomic_output_dir(args.out) as out:
+        if out is not None:
+            write_json(out / "selection.json", summary)
+            rows = ["iteration,objective,trial_objective,radius,predicted,actual,ratio,accepted,w"]
+            for s in res.trajectory:
+                rows.append(",".join([str(s.iteration)] + [f"{x:.10g}" for x in (
+                    s.objective, s.trial_objective, s.radius, s.predicted, s.actual, s.ratio)]
+                    + [str(bool(s.accepted)).lower(), " ".join(f"{x:.4f}" for x in s.w)]))
+            (out / "trajectory.csv").write_text("\n".join(rows) + "\n")
+            rows = ["order,stage,lesions,objective"]
+            rows += [f"{j},{c.stage},{' '.join(map(str, c.indices))},{c.objective:.10g}"
+                     for j, c in enumerate(res.candidates)]
+            (out / "candidates.csv").write_text("\n".join(rows) + "\n")
+            if exh is not None:
+                rows = ["lesions,objective"] + [f"{' '.join(map(str, c.indices))},{c.objective:.10g}"
+                                                for c in exh.candidates]
+                (out / "exhaustive.csv").write_text("\n".join(rows) + "\n")
+            _figure(out / "selection.png", res, exh)
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"chosen lesions {list(res.indices)} "
+              f"({', '.join(c['type'] + ' ' + str(c['vessel']) for c in chosen)}): "
+              f"J = {res.objective:.6g}; {res.n_objective_evals} simulations + "
+              f"{res.n_gradient_evals} gradients = {res.simulation_equivalents:g} "
+              f"simulation equivalents of C({n},{args.k}) = {total}")
+        if exh is not None:
+            print(f"exhaustive optimum {list(exh.indices)} J = {exh.objective:.6g}; "
+                  f"rank of the selection {summary['rank']} of {total}")
+    return 0
+
+
+def comparison(res, exh) -> dict:
+    """Rank of a selection among all subsets, gap to the optimum and simulations saved."""
+    vals = np.array([c.objective for c in exh.candidates])
+    rank = int(np.sum(vals < res.objective - 1e-12 * max(1.0, abs(res.objective)))) + 1
+    return {
+        "exhaustive_indices": list(exh.indices), "exhaustive_objective": exh.objective,
+        "rank": rank, "objective_gap": res.objective - exh.objective,
+        "exhaustive_simulations": exh.n_objective_evals,
+        "simulations_saved": exh.n_objective_evals - res.simulation_equivalents,
+        "fraction_of_exhaustive": res.simulation_equivalents / exh.n_objective_evals,
+    }  # fmt: skip
+
+
+def _figure(path, res, exh) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    vals = [c.objective for c in res.candidates]
+    ax[0].plot(np.arange(len(vals)), vals, "o", color="k", ms=4, label="0/1 candidates")
+    ax[0].plot(np.arange(len(vals)), np.minimum.accumulate(vals) if vals else [], "-", color="C3",
+               label="best so far")
+    if res.trajectory:
+        ax[0].plot([-1] * len(res.trajectory), [s.objective for s in res.trajectory], "s",
+                   color="C0", ms=4, label="relaxed iterates")
+    ax[0].set_xlabel("candidate (order simulated)")
+    ax[0].set_ylabel("J")
+    ax[0].legend()
+    if exh is not None:
+        v = np.sort([c.objective for c in exh.candidates])
+        ax[1].plot(np.arange(1, v.size + 1), v, color="k")
+        ax[1].axhline(res.objective, color="C3", ls="--", label="selected")
+        ax[1].set_xscale("log")
+        ax[1].set_xlabel("rank among all subsets")
+        ax[1].set_ylabel("J")
+        ax[1].legend()
+    else:
+        ax[1].bar(np.arange(res.w.size), res.w_relaxed if res.w_relaxed is not None else res.w,
+                  color="0.6", label="relaxed w")
+        ax[1].plot(np.arange(res.w.size), res.w, "k^", label="selected")
+        ax[1].set_xlabel("lesion")
+        ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

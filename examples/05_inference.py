@@ -1,0 +1,79 @@
+# %% [markdown]
+# # Parameter inference with uncertainty
+#
+# Fit the terminal impedance Z_trm of the two outlet regions (distal to a lesion /
+# elsewhere) and one ring severity to synthetic measurements — mean, systolic and
+# diastolic MPA pressure, the MPA waveform and the LPA/RPA flow split — made by the
+# model at known values with noise; report the Gauss–Newton/Laplace uncertainty.
+#
+# Size switch: `CTE_JAX_EXAMPLE_SIZE=small` uses the 9-vessel synthetic network;
+# the default uses case d of the built-in network.
+
+# %%
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import cte_jax  # noqa: F401  (float64)
+from cte_jax.case_model import case_model, scenario
+from cte_jax.commands.infer import make_fit_problem, select_parameters
+from cte_jax.inflow import Inflow
+from cte_jax.network import Network
+from cte_jax.scenarios import Lesion, build_case
+from cte_jax.sensitivity import SensitivityProblem, case_parameters
+from cte_jax.solver import SolverSettings
+from cte_jax.treatment.inference import fit
+
+SMALL = os.environ.get("CTE_JAX_EXAMPLE_SIZE", "full") == "small"
+
+# %%
+if SMALL:
+    period = 0.85
+    t = np.arange(128) * period / 128
+    inflow = Inflow.from_samples(60.0 + 40.0 * np.sin(2 * np.pi * t / period) ** 3, period)
+    net = Network.build([3.0, 2.5, 2.0, 1.5, 1.2, 1.0, 1.1, 1.3, 0.9],
+                        [0.8, 0.55, 0.6, 0.3, 0.32, 0.28, 0.58, 0.4, 0.35],
+                        [[1, 2], [3, 4, 5], [6], [], [], [], [7, 8], [], []], points_per_cm=4)
+    lesions = (Lesion("ring", 0, 0.8), Lesion("ring", 6, 0.85), Lesion("web", 3, 0.01),
+               Lesion("web", 4, 0.02), Lesion("web", 7, 0.008))
+    steps = 8192
+    cm = case_model(build_case(net, "d", lesions), inflow=inflow, steps_per_period=steps)
+    settings = SolverSettings(steps_per_period=steps, samples_per_period=32, block_samples=16,
+                              fixed_periods=3)
+else:
+    steps = 16384
+    cm = scenario("d", steps_per_period=steps)
+    settings = SolverSettings(steps_per_period=steps, samples_per_period=256, fixed_periods=6)
+
+ps = case_parameters(cm, ("severity", "z_trm"), steps_per_period=steps)
+names = ["severity[0]", "z_trm[downstream]", "z_trm[other]"]
+idx = select_parameters(ps, names)
+truth = ps.theta0[idx] * np.array([0.9, 0.5, 2.0])
+
+# %% [markdown]
+# ## Synthetic measurements
+
+# %%
+prob = SensitivityProblem(ps, settings)
+_, _, predictions = make_fit_problem(prob, idx, {"mpap": (0.0, 1.0)})
+pred = {k: np.asarray(v) for k, v in jax.jit(predictions)(jnp.asarray(truth)).items()}
+rng = np.random.default_rng(7)
+sigma = {"mpap": 0.3, "p_sys": 0.5, "p_dia": 0.5, "p_mpa": 0.5, "lpa_fraction": 0.005}
+measurements = {k: (pred[k] + s * rng.normal(size=np.shape(pred[k])), s) for k, s in sigma.items()}
+print({k: float(np.mean(v[0])) for k, v in measurements.items()})
+
+# %% [markdown]
+# ## Fit (bounded Levenberg–Marquardt) and Laplace uncertainty
+
+# %%
+residual, targets, _ = make_fit_problem(prob, idx, measurements)
+lower = np.array([0.0, 1e5, 1e5])
+upper = np.array([0.99, 1e10, 1e10])
+res = fit(residual, ps.theta0[idx], bounds=(lower, upper), scale_covariance=False, max_steps=64)
+print(res.summary(names))
+z = (res.theta - truth) / res.standard_errors
+for nm, tr, est, se, zz in zip(names, truth, res.theta, res.standard_errors, z):
+    print(f"{nm:>18}: truth {tr:.5g}, estimate {est:.5g} ± {se:.3g} ({zz:+.2f} SE)")
+assert res.converged and np.all(np.abs(z) < 3)

@@ -1,0 +1,185 @@
+"""`cte-jax sensitivity`, `select` and `infer`: argument errors, and end-to-end on a small case.
+
+The end-to-end tests run the commands on case d of the small synthetic 9-vessel network
+of `test_lesion_solver.py` (2 rings, 3 webs, fast structured-tree outlets, dt = T/8192,
+32 samples, 2–3 fixed periods) by substituting the network loader of the commands
+(`cte_jax.commands.sweep._base`); they compile reverse- and forward-mode runs and are
+`slow` on the shared 2-core machine. They check that the selection finds the exhaustive
+optimum (computed in the test), that gradients are finite at every 0/1 treatment and at
+w = 0 and w = 1, and that inference recovers known parameters from noisy synthetic data
+within the reported uncertainty.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_lesion_solver import pulse_inflow, small_network
+
+from cte_jax.commands import infer as infer_cmd
+from cte_jax.commands import select as select_cmd
+from cte_jax.commands import sensitivity as sens_cmd
+from cte_jax.commands._common import CommandError
+from cte_jax.scenarios import Lesion
+
+SMALL_LESIONS = (
+    Lesion("ring", 0, 0.8),
+    Lesion("ring", 6, 0.85),
+    Lesion("web", 3, 0.01),
+    Lesion("web", 4, 0.02),
+    Lesion("web", 7, 0.008),
+)
+DT = ["--dt", str(0.85 / 8192), "--samples", "32"]
+
+
+def _parser(mod) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"cte-jax {mod.NAME}")
+    mod.add_arguments(p)
+    p.set_defaults(_run=mod.run)
+    return p
+
+
+def _main(mod, argv) -> int:
+    args = _parser(mod).parse_args(argv)
+    return int(args._run(args) or 0)
+
+
+@pytest.fixture
+def small_case(monkeypatch):
+    """Substitute the small network for the commands' network loader."""
+    from cte_jax.commands import sweep
+
+    monkeypatch.setattr(sweep, "_base", lambda args: (small_network(), SMALL_LESIONS,
+                                                      pulse_inflow(), "consistent"))
+
+
+# ------------------------------------------------------------------ argument errors
+
+
+def test_argument_errors_are_clear(tmp_path):
+    with pytest.raises(SystemExit):
+        _parser(sens_cmd).parse_args(["--params", "severity,stiffness"])
+    with pytest.raises(SystemExit):
+        _parser(select_cmd).parse_args(["--objective", "wss=1"])
+    assert select_cmd._weights("mpap=1,kl") == {"mpap": 1.0, "kl": 1.0}
+    bad = tmp_path / "t.json"
+    bad.write_text("{not json")
+    with pytest.raises(CommandError, match="not valid JSON"):
+        infer_cmd.read_targets(bad)
+    bad.write_text(json.dumps({"targets": {"mpap": {"value": 30}}}))
+    with pytest.raises(CommandError, match="'value' and 'sigma'"):
+        infer_cmd.read_targets(bad)
+    with pytest.raises(CommandError, match="cannot read"):
+        infer_cmd.read_targets(tmp_path / "missing.json")
+    good = tmp_path / "g.json"
+    good.write_text(json.dumps({"targets": {"mpap": {"value": 30, "sigma": 1},
+                                            "p_mpa": {"value": [1, 2, 3], "sigma": 0.5}}}))
+    meas, params = infer_cmd.read_targets(good)
+    assert meas["p_mpa"][0].shape == (3,) and params == {}
+    bad.write_text(json.dumps({"targets": {"wss": {"value": 1, "sigma": 1}}}))
+    with pytest.raises(CommandError, match="unknown target 'wss'"):
+        _main(infer_cmd, ["--targets", str(bad), "--params", "z_trm"])
+    with pytest.raises(CommandError, match="unknown parameter 'stiff'"):
+        _main(infer_cmd, ["--targets", str(good), "--params", "stiff"])
+
+
+# ------------------------------------------------------------------ end to end (slow)
+
+
+@pytest.mark.slow
+def test_sensitivity_command_writes_tables_and_figure(small_case, tmp_path):
+    out = tmp_path / "sens"
+    rc = _main(sens_cmd, ["--scenario", "d", "--periods", "2", "--params", "severity,k_perm,z_trm",
+                          "--out", str(out)] + DT)
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_parameters"] == 5 + 2 and summary["status"] == "ok"
+    assert summary["outputs"][:3] == ["mpap", "r_mpa", "kl"]
+    rows = list(csv.DictReader((out / "sensitivity.csv").open()))
+    assert len(rows) == (3 + 5) * 7
+    d = {(r["output"], r["parameter"]): float(r["derivative"]) for r in rows}
+    assert d[("mpap", "severity[0]")] > 0 and d[("mpap", "k_perm[2]")] < 0
+    assert d[("ffr[1]", "severity[1]")] < 0
+    assert (out / "sensitivity.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_select_finds_the_exhaustive_optimum_and_gradients_are_finite(small_case, tmp_path):
+    out = tmp_path / "sel"
+    rc = _main(select_cmd, ["--scenario", "d", "--k", "2", "--method", "gradient", "--periods",
+                            "2", "--compare-exhaustive", "--out", str(out)] + DT)
+    assert rc == 0
+    s = json.loads((out / "selection.json").read_text())
+    assert s["n_combinations"] == 10 and s["exhaustive_simulations"] == 10
+    assert s["rank"] == 1 and s["indices"] == s["exhaustive_indices"]
+    # the objective J = mPAP(w)/mPAP(0) of the exhaustive table, independently:
+    rows = list(csv.DictReader((out / "exhaustive.csv").open()))
+    best = min(rows, key=lambda r: float(r["objective"]))
+    assert [int(x) for x in best["lesions"].split()] == s["indices"]
+    assert s["n_objective_evals"] >= 1 and s["n_gradient_evals"] >= 1
+
+    # gradients finite at every 0/1 treatment and at w = 0 and w = 1
+    args = sens_cmd.argparse.Namespace(scenario="d", network=None, inflow=None, lesions=None,
+                                       convention=None, dt=0.85 / 8192, periods=2, samples=32)
+    from cte_jax.treatment.bpa import make_plan
+
+    cm, _, settings, _ = sens_cmd.build_models(args, baseline=False)
+    oargs, _ = select_cmd.objective_args(make_plan(cm), settings, {"mpap": 1.0, "r_mpa": 1.0})
+    W = [np.zeros(5), np.ones(5)]
+    for T in itertools.combinations(range(5), 2):
+        w = np.zeros(5)
+        w[list(T)] = 1.0
+        W.append(w)
+    grad = jax.grad(select_cmd.treatment_objective)
+    g = eqx.filter_jit(lambda ws: jax.vmap(lambda w: grad(w, oargs))(ws))(jnp.asarray(np.stack(W)))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+@pytest.mark.slow
+def test_infer_recovers_known_parameters_within_uncertainty(small_case, tmp_path):
+    """Synthetic targets (mean/sys/dia MPA pressure, waveform, LPA split) from the model at
+    known Z_trm per region and ring severity, with noise; the fit recovers them within
+    3 reported standard errors."""
+    from cte_jax.sensitivity import SensitivityProblem, case_parameters
+
+    args = sens_cmd.argparse.Namespace(scenario="d", network=None, inflow=None, lesions=None,
+                                       convention=None, dt=0.85 / 8192, periods=3, samples=32)
+    cm, _, settings, info = sens_cmd.build_models(args, baseline=False)
+    ps = case_parameters(cm, ("severity", "z_trm"), steps_per_period=info["steps_per_period"])
+    names = ["severity[0]", "z_trm[downstream]", "z_trm[other]"]
+    idx = infer_cmd.select_parameters(ps, names)
+    assert [ps.names[i] for i in idx] == names
+    truth = ps.theta0[idx] * np.array([0.9, 0.5, 2.0])
+    dummy = {"mpap": (0.0, 1.0)}
+    _, _, predictions = infer_cmd.make_fit_problem(SensitivityProblem(ps, settings), idx, dummy)
+    pred = {k: np.asarray(v) for k, v in jax.jit(predictions)(jnp.asarray(truth)).items()}
+    rng = np.random.default_rng(7)
+    sig = {"mpap": 0.3, "p_sys": 0.5, "p_dia": 0.5, "p_mpa": 0.5, "lpa_fraction": 0.005}
+    targets = {k: {"value": (pred[k] + s * rng.normal(size=np.shape(pred[k]))).tolist(),
+                   "sigma": s} for k, s in sig.items()}
+    tfile = tmp_path / "targets.json"
+    tfile.write_text(json.dumps({"targets": targets, "parameters": {
+        "z_trm[downstream]": {"lower": 1e5, "upper": 1e10},
+        "z_trm[other]": {"lower": 1e5, "upper": 1e10}}}))
+    out = tmp_path / "fit"
+    rc = _main(infer_cmd, ["--scenario", "d", "--periods", "3", "--targets", str(tfile),
+                           "--params", ",".join(names), "--known-sigma", "--out", str(out)] + DT)
+    assert rc == 0
+    rows = list(csv.DictReader((out / "fit.csv").open()))
+    est = np.array([float(r["estimate"]) for r in rows])
+    se = np.array([float(r["standard_error"]) for r in rows])
+    assert [r["parameter"] for r in rows] == names
+    assert np.all(se > 0) and np.all(np.isfinite(se))
+    assert np.all(np.abs(est - truth) <= 3 * se), (est, truth, se)
+    # the start was off by more than the uncertainty: the data moved the estimate
+    assert np.any(np.abs(ps.theta0[idx] - truth) > 5 * se)
+    fitj = json.loads((out / "fit.json").read_text())
+    assert fitj["converged"] and set(fitj["targets"]) == set(sig)
