@@ -15,35 +15,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_lesion_solver import PERIOD, pulse_inflow, small_network
 
 import cte_jax  # noqa: F401
 from cte_jax import lesions
 from cte_jax.conventions import COLEBANK2021, CONSISTENT
-from cte_jax.inflow import Inflow
 from cte_jax.lesions import RingLesions, WebLesions
 from cte_jax.model import Model, tree_outlet
-from cte_jax.network import Network
 from cte_jax.outlets import Windkessel
 from cte_jax.solver import SolverSettings, SolverState, Status, simulate
 from cte_jax.units import MMHG
 from cte_jax.wall import StiffnessLaw
 
 KLA = StiffnessLaw(2.5e6, -15.0, 6.4e4)
-PERIOD = 0.85
 SET = SolverSettings(steps_per_period=2048, samples_per_period=64, block_samples=16)
-
-
-def small_network() -> Network:
-    """0 → (1, 2); 1 → (3, 4, 5); 2 → 6 (joint); 6 → (7, 8); terminals 3, 4, 5, 7, 8."""
-    length = [3.0, 2.5, 2.0, 1.5, 1.2, 1.0, 1.1, 1.3, 0.9]
-    radius = [0.8, 0.55, 0.6, 0.3, 0.32, 0.28, 0.58, 0.4, 0.35]
-    daughters = [[1, 2], [3, 4, 5], [6], [], [], [], [7, 8], [], []]
-    return Network.build(length, radius, daughters, points_per_cm=4)
-
-
-def pulse_inflow(k: int = 128) -> Inflow:
-    t = np.arange(k) * PERIOD / k
-    return Inflow.from_samples(60.0 + 40.0 * np.sin(2 * np.pi * t / PERIOD) ** 3, PERIOD)
 
 
 def windkessel_model(r_scale: float = 1.0, *, severity=None, convention=CONSISTENT) -> Model:
