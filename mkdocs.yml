@@ -49,3 +49,4 @@ nav:
   - Selection and inference: select_infer.md
   - Conventions: conventions.md
   - Command line: cli.md
+  - Example notebooks: notebooks.md

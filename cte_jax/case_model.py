@@ -357,29 +357,34 @@ normotensive = _named(
     "Normotensive scenario (paper Table 1–2): k^la = (2.5e6 g cm⁻¹ s⁻², −15 cm⁻¹, "
     "6.4e4 g cm⁻¹ s⁻²), k^sa = (2.5e7, −15, 8e5), Z_trm = 1e5 g cm⁻⁴ s⁻¹, no lesions.",
 )
+"""`normotensive(base=None, lesions=None, *, inflow=None, steps_per_period=16384, convention=None, outlet_kind="fast") -> CaseModel`: the normotensive scenario, [`scenario`][cte_jax.case_model.scenario] with its name (parameters in the function's own docstring, paper Tables 1–3)."""
 cteph_a = _named(
     "a",
     "CTEPH case (a), lesions only (paper Tables 1–3): normotensive parameters plus the "
     "ring (area reduction 0.9) and web (K_perm = 0.009 cm²) lesions, lesion vessels "
     "tenfold stiffer (k3 ×10).",
 )
+"""`cteph_a(base=None, lesions=None, *, inflow=None, steps_per_period=16384, convention=None, outlet_kind="fast") -> CaseModel`: the case (a) scenario, [`scenario`][cte_jax.case_model.scenario] with its name (parameters in the function's own docstring, paper Tables 1–3)."""
 cteph_b = _named(
     "b",
     "CTEPH case (b), lesions with local remodelling: k^la = (2.5e6, −20, 8e4), "
     "k^sa = (5e7, −20, 1.6e6); downstream of the lesions radii ×0.6, k3 ×2, tree k3^sa "
     "×10 and Z_trm = 1e8 g cm⁻⁴ s⁻¹; elsewhere Z_trm = 1e6.",
 )
+"""`cteph_b(base=None, lesions=None, *, inflow=None, steps_per_period=16384, convention=None, outlet_kind="fast") -> CaseModel`: the case (b) scenario, [`scenario`][cte_jax.case_model.scenario] with its name (parameters in the function's own docstring, paper Tables 1–3)."""
 cteph_c = _named(
     "c",
     "CTEPH case (c), lesions with global small-vessel arteriopathy: as (b), plus every "
     "other vessel with CSA < 5 mm² radius ×0.6; Z_trm = 1e7 g cm⁻⁴ s⁻¹ elsewhere.",
 )
+"""`cteph_c(base=None, lesions=None, *, inflow=None, steps_per_period=16384, convention=None, outlet_kind="fast") -> CaseModel`: the case (c) scenario, [`scenario`][cte_jax.case_model.scenario] with its name (parameters in the function's own docstring, paper Tables 1–3)."""
 cteph_d = _named(
     "d",
     "CTEPH case (d), lesions with proximal remodelling and small-vessel arteriopathy: as "
     "(c), plus other vessels with CSA > 10 mm² radius ×1.1; k^la = (1e7, −10, 2e5); "
     "Z_trm = 1e8 g cm⁻⁴ s⁻¹ everywhere.",
 )
+"""`cteph_d(base=None, lesions=None, *, inflow=None, steps_per_period=16384, convention=None, outlet_kind="fast") -> CaseModel`: the case (d) scenario, [`scenario`][cte_jax.case_model.scenario] with its name (parameters in the function's own docstring, paper Tables 1–3)."""
 
 CONSTRUCTORS = {
     "normotensive": normotensive,

@@ -99,6 +99,18 @@ class Convention:
             [`cte_jax.junctions`][cte_jax.junctions]); the full-step form is stable and
             reproduces the reference's case-(a) outputs to 1e-5 mmHg, so both
             conventions use it.
+        junction_pressure: What is continuous across a junction (DESIGN.md §3).
+            `"static"`: the pressure p (the reference and the paper). `"total"`: the
+            total pressure p + ½ρu², with the dynamic pressure of each branch taken
+            from its boundary velocity at the previous step (a lag of one Δt, so the
+            Newton system keeps its two unknowns). Static-pressure continuity is not
+            energy-consistent: where a junction accelerates the flow it creates
+            mechanical energy ½ρ(u_d² − u_p²) per unit volume. On the reference
+            network's case (b), terminal vessel 203 (r = 0.29 cm, L = 2.47 cm,
+            u = 96 cm/s, Mach 0.41, fed by a parent at 33 cm/s) then carries a growing
+            quarter-wave mode at ≈ 25 Hz (c/4L = 24 Hz) under the physical tree
+            impedance; the run fails within two periods, faster at smaller Δt (a
+            property of the model, not the scheme). Total-pressure continuity removes it.
     """
 
     name: str = "consistent"
@@ -116,6 +128,7 @@ class Convention:
     ring_shortening: bool = True
     ring_length_rule: Literal["severity_scaled", "quarter"] = "severity_scaled"
     lesion_half_step: Literal["full_step", "half_step"] = "full_step"
+    junction_pressure: Literal["total", "static"] = "total"
 
     def replace(self, **changes) -> Convention:
         """Return a copy with some fields changed."""
@@ -141,6 +154,7 @@ COLEBANK2021 = Convention(
     ring_shortening=True,
     ring_length_rule="severity_scaled",
     lesion_half_step="full_step",
+    junction_pressure="static",
 )
 """Convention of the authors' reference solver (reproduces `../shared/reference/`)."""
 

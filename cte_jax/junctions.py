@@ -156,13 +156,18 @@ def _branches(p, ph, *, q_old, a_old, q_half, a_half, r2_half, s_half, theta, s,
     )  # fmt: skip
 
 
-def _plain_system(arrays, sign, rho, dt):
-    """(P, P½) → (q1, a1, G1, G2, J) of a junction group with pressure continuity."""
+def _plain_system(arrays, sign, rho, dt, offset=None):
+    """(P, P½) → (q1, a1, G1, G2, J) of a junction group with pressure continuity.
+
+    With `offset` [J, B] the branch pressures are P − offset (total-pressure
+    continuity with a lagged dynamic pressure, see `solve_junctions`).
+    """
     s = sign[None, :]
     kw = dict(arrays, s=s, rho=rho, dt=dt)
+    off = 0.0 if offset is None else offset
 
     def system(p, ph):
-        b = _branches(p[:, None], ph[:, None], **kw)
+        b = _branches(p[:, None] - off, ph[:, None] - off, **kw)
         g1 = jnp.sum(s * b["qb"], axis=1)
         g2 = jnp.sum(s * b["q1"], axis=1)
         j11 = jnp.sum(s * b["dqb"], axis=1)
@@ -173,7 +178,7 @@ def _plain_system(arrays, sign, rho, dt):
     return system
 
 
-def _lossy_system(arrays, sign, rho, dt, loss):
+def _lossy_system(arrays, sign, rho, dt, loss, offset=None):
     """x = (P, P½, Q, Q½) → (q1, a1, R [..., J, 4], J [..., J, 4, 4]) of a lesion group.
 
     Augmented form: Q and Q½ stand for the parent's boundary flow at n+1 and n+½ in
@@ -189,8 +194,12 @@ def _lossy_system(arrays, sign, rho, dt, loss):
     dau = {k: (v[:, 1:] if getattr(v, "ndim", 0) == 2 else v) for k, v in kw.items()}
     q_n = arrays["q_old"][:, 0]
     s0, sd = sign[0], s[:, 1:]
+    # Total-pressure continuity: the branch pressures are P − offset (constant in P).
+    off0 = 0.0 if offset is None else offset[:, 0]
+    offd = 0.0 if offset is None else offset[:, 1:] - offset[:, :1]
 
     def system(p, ph, q, qh):
+        p, ph = p - off0, ph - off0
         b0 = {k: v[..., 0] for k, v in _branches(p[..., None], ph[..., None], **par).items()}
         d1, d1_q, d1_a = loss(q, b0["a1"], q_n, dt)
         pd = p - d1
@@ -204,7 +213,7 @@ def _lossy_system(arrays, sign, rho, dt, loss):
         else:  # the n+1 loss in both equations
             phd = ph - d1
             phd_p, phd_ph, phd_q, phd_qh = pd_p - 1.0, jnp.ones_like(p), pd_q, zero
-        bd = _branches(pd[..., None], phd[..., None], **dau)
+        bd = _branches(pd[..., None] - offd, phd[..., None] - offd, **dau)
         sqb = jnp.sum(sd * bd["dqb"], axis=-1)
         se = jnp.sum(sd * bd["e"], axis=-1)
         sf = jnp.sum(sd * bd["f"], axis=-1)
@@ -283,6 +292,7 @@ def solve_junctions(
     n_iter: int,
     loss: RingLoss | WebLoss | None = None,
     q_guess: Float[Array, "2 J"] | None = None,
+    offset: Float[Array, "J B"] | None = None,
 ) -> tuple[Array, Array, Array, Array, Array, Array]:
     """Solve all junctions of one kind (B = 1 + number of daughters branches).
 
@@ -308,6 +318,12 @@ def solve_junctions(
             n+½, shape [2, J] — the previous step's (an inertia-dominated lesion
             changes its flow slowly, so this is a far better start than the branch
             values at the pressure guess); default those branch values.
+        offset: Per-branch pressure offsets (dyn/cm²): branch b's pressure is
+            P − offset_b. With offset_b = ½ρ(u_b^n)², u the branch's boundary velocity at
+            time n, the junction conserves total pressure p + ½ρu² (lagged one step)
+            instead of static pressure — the energy-consistent condition
+            (`Convention.junction_pressure = "total"`); P, P½ are then the (parent's)
+            total pressures. None: static-pressure continuity (the reference).
 
     Returns:
         (q_new [J, B], a_new [J, B], P, P_half, residual [J], Q [2, J]) where P,
@@ -320,7 +336,7 @@ def solve_junctions(
                   s_half=s_half, theta=theta, a0=a0, ehr=ehr, fv=fv, fb=fb)  # fmt: skip
     p, ph = p_guess, ph_guess
     if loss is None:
-        system = _plain_system(arrays, sign, rho, dt)
+        system = _plain_system(arrays, sign, rho, dt, offset)
         for _ in range(n_iter):
             _, _, g1, g2, (j11, _, j21, j22) = system(p, ph)
             # Jacobian [[j11, 0], [j21, j22]] (G_1 does not depend on P^{n+½}).
@@ -332,10 +348,12 @@ def solve_junctions(
         qs = jnp.stack([q1[:, 0], q1[:, 0]])
         return q1, a1, p, ph, jnp.maximum(jnp.abs(g1), jnp.abs(g2)), qs
 
-    lossy = _lossy_system(arrays, sign, rho, dt, loss)
+    lossy = _lossy_system(arrays, sign, rho, dt, loss, offset)
     par = {k: (v[:, :1] if v.ndim == 2 else v) for k, v in arrays.items()}
     if q_guess is None:
-        b0 = _branches(p[:, None], ph[:, None], s=sign[None, :1], rho=rho, dt=dt, **par)
+        o0 = 0.0 if offset is None else offset[:, :1]
+        b0 = _branches(p[:, None] - o0, ph[:, None] - o0, s=sign[None, :1], rho=rho, dt=dt,
+                       **par)  # fmt: skip
         q_guess = jnp.stack([b0["q1"][:, 0], b0["qb"][:, 0]])
     x = jnp.concatenate([jnp.stack([p, ph]), q_guess])  # [4, J]
     lam = jnp.asarray(LINE_SEARCH)[:, None, None]

@@ -496,6 +496,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     oconst = outlet.prepare(n_per, block, dt)
     if (lay.rings, lay.webs) != _lesion_sites(model):
         raise ValueError("the layout's lesion sites differ from the model's (use _layout(topo, *_lesion_sites(model)))")
+    total_pressure = model.convention.junction_pressure == "total"
     groups = []
     for g in lay.groups:
         vs = jnp.asarray(g.vessels)
@@ -562,9 +563,15 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         jp, jph, jq, jres = [], [], [], jnp.zeros(())
         for g, pg, phg, qg in zip(groups, st.jp, st.jph, st.jq, strict=True):
             nodes, halves = g["nodes"], g["halves"]
+            qon, aon = qo[nodes], ao[nodes]
+            if total_pressure:  # ½ρu² of each branch at n (Convention.junction_pressure)
+                u_n = qon / aon
+                offset = 0.5 * rho * u_n * u_n
+            else:
+                offset = None
             q1, a1, p_sol, ph_sol, res, q_sol = solve_junctions(
-                q_old=qo[nodes],
-                a_old=ao[nodes],
+                q_old=qon,
+                a_old=aon,
                 q_half=qh[halves],
                 a_half=ah[halves],
                 r2_half=r2h[halves],
@@ -582,6 +589,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
                 n_iter=g["iters"],
                 loss=g["loss"],
                 q_guess=None if g["loss"] is None else qg,
+                offset=offset,
             )
             qn = qn.at[nodes].set(q1)
             an = an.at[nodes].set(a1)

@@ -2,7 +2,11 @@
 
 Each runs as a script at reduced size (`CTE_JAX_EXAMPLE_SIZE=small`: coarse Δt, few
 periods, small batches) with its figures written to a temporary directory; any error
-fails the test. The notebooks assert their own results where they have one.
+fails the test. The notebooks assert their own results where they have one (02: case a
+against the authors' solver once converged, Fig. 2 monotonicity; 03: the batch of
+treatments against one treated run; 06: every convention item switched = the
+`colebank2021` result). A notebook that needs third-party data it cannot find prints
+a line starting with `SKIP_MARKER` and exits 0: the test then skips with that line.
 """
 
 from __future__ import annotations
@@ -15,9 +19,17 @@ from pathlib import Path
 import pytest
 
 EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("[0-9][0-9]_*.py"))
-# Reverse-mode compiles through the solver take minutes on a 2-core machine: these
-# notebooks run in the slow suite.
-SLOW = {"04_gradients_and_selection", "05_inference"}
+# Reverse-mode compiles through the solver take minutes on a 2-core machine (04, 05);
+# 06 compiles and runs ~15 models of the built-in network (~4 min): the slow suite.
+SLOW = {"04_gradients_and_selection", "05_inference", "06_consistent_vs_reference"}
+SKIP_MARKER = "CTE_JAX_EXAMPLE_SKIP:"
+
+
+def _run(path: Path, tmp_path: Path, **env_extra: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, CTE_JAX_EXAMPLE_SIZE="small", CTE_JAX_EXAMPLE_OUT=str(tmp_path),
+               MPLBACKEND="Agg", **env_extra)  # fmt: skip
+    return subprocess.run([sys.executable, str(path)], env=env, capture_output=True,
+                          text=True, timeout=1800, check=False, cwd=tmp_path)  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -26,9 +38,21 @@ SLOW = {"04_gradients_and_selection", "05_inference"}
     ids=lambda p: p.stem,
 )
 def test_example_runs_at_small_size(path, tmp_path):
-    env = dict(os.environ, CTE_JAX_EXAMPLE_SIZE="small", CTE_JAX_EXAMPLE_OUT=str(tmp_path),
-               MPLBACKEND="Agg")  # fmt: skip
-    proc = subprocess.run([sys.executable, str(path)], env=env, capture_output=True,
-                          text=True, timeout=1800, check=False, cwd=tmp_path)  # fmt: skip
+    proc = _run(path, tmp_path)
     assert proc.returncode == 0, proc.stderr[-4000:]
+    skip = [line for line in proc.stdout.splitlines() if line.startswith(SKIP_MARKER)]
+    if skip:
+        pytest.skip(skip[0][len(SKIP_MARKER):].strip())
     assert any(tmp_path.iterdir()) or "figures" not in path.read_text()
+
+
+def test_reproduction_notebook_stops_cleanly_without_data(tmp_path):
+    """02 without the third-party data: exit 0, the skip marker, nothing computed."""
+    path = next(p for p in EXAMPLES if p.stem.startswith("02_"))
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = _run(path, out, CTE_JAX_SHARED=str(tmp_path / "no_such_dir"))
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert any(line.startswith(SKIP_MARKER) and "no_such_dir" in line
+               for line in proc.stdout.splitlines()), proc.stdout  # fmt: skip
+    assert not any(out.glob("colebank2021_*"))

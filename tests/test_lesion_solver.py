@@ -184,25 +184,44 @@ def test_zero_loss_junction_equals_plain_junction():
 # ------------------------------------------------------------------ in the network
 
 
-def test_zero_severity_is_the_plain_network():
+@pytest.mark.parametrize("junction", ["static", "total"])
+def test_zero_severity_is_the_plain_network(junction):
     """Rings at severity 0 (L_s = 0.25·0·L = 0) and a web of zero length reproduce the
-    lesion-free network (the lesion junctions reduce to the plain ones)."""
-    plain = lesion_model(rings=False, webs=False)
-    model = lesion_model(severity=(0.0, 0.0))
+    lesion-free network (the lesion junctions reduce to the plain ones). With static-
+    pressure junctions every FFR is then 1; with total-pressure junctions the mean
+    total pressure p + ½ρu² is continuous instead (the static FFR differs from 1 by
+    the Bernoulli term)."""
+    conv = CONSISTENT.replace(junction_pressure=junction)
+    plain = lesion_model(rings=False, webs=False, convention=conv)
+    model = lesion_model(severity=(0.0, 0.0), convention=conv)
     model = eqx.tree_at(lambda m: m.webs.length, model, jnp.zeros(1))
     s = SET.replace(fixed_periods=1)
     a, b = simulate(plain, settings=s), simulate(model, settings=s)
     assert int(a.status) == int(b.status) == Status.OK
     np.testing.assert_allclose(np.asarray(b.p), np.asarray(a.p), rtol=1e-9, atol=1e-6)
     np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(lesion_ffr(model, b)), 1.0, atol=1e-9)
+    ffr = np.asarray(lesion_ffr(model, b))
+    if junction == "static":
+        np.testing.assert_allclose(ffr, 1.0, atol=1e-9)
+        return
+    p, q, ar = (np.asarray(x) for x in (b.p, b.q, b.area))
+    rho = float(model.rho)
+    for _, v, d in lesion_vessels(model):
+        tot_p = np.mean(p[:, 2, v] + 0.5 * rho * (q[:, 2, v] / ar[:, 2, v]) ** 2)
+        tot_d = np.mean(p[:, 0, d] + 0.5 * rho * (q[:, 0, d] / ar[:, 0, d]) ** 2)
+        dyn = np.mean(0.5 * rho * (q[:, 2, v] / ar[:, 2, v]) ** 2)
+        # The dynamic pressure is lagged one step: a small fraction of it remains.
+        assert abs(tot_d - tot_p) < 1e-2 * dyn
+    assert np.max(np.abs(ffr - 1.0)) > 1e-4  # the Bernoulli term is visible
 
 
 @pytest.mark.parametrize("convention", [CONSISTENT, COLEBANK2021], ids=lambda c: c.name)
 def test_loss_in_pressure_continuity_and_mass_conservation_every_step(convention):
     """At every step: parent outlet flow = Σ daughter inlet flows, both daughters have
     the parent's pressure minus Δp(q_parent, A_parent) (ring) / the web's Δp — to the
-    Newton tolerance (flow residual ≤ 1e-9 of the 100 ml/s flow scale)."""
+    Newton tolerance (flow residual ≤ 1e-9 of the 100 ml/s flow scale). With
+    total-pressure junctions (consistent) the pressures are p + ½ρu², u of the
+    previous step."""
     model = lesion_model(convention=convention)
     lay = _layout(model.network.topology, *_lesion_sites(model))
     step, init, _, dt, begin, _ = _make_step(model, SET, lay)
@@ -221,8 +240,13 @@ def test_loss_in_pressure_continuity_and_mass_conservation_every_step(convention
     a0 = np.asarray(model.network.area0)
     ehr = np.asarray(model.ehr)
 
+    total = convention.junction_pressure == "total"
+    u_prev = np.asarray(q_prev) / np.concatenate([np.asarray(st0.a)[None], areas[:-1]])
+    rho = float(model.rho)
+
     def pressure(v, node):
-        return (4.0 / 3.0) * ehr[v] * (np.sqrt(areas[:, node] / a0[v]) - 1.0)
+        p = (4.0 / 3.0) * ehr[v] * (np.sqrt(areas[:, node] / a0[v]) - 1.0)
+        return p + 0.5 * rho * u_prev[:, node] ** 2 if total else p
 
     f = convention.lesion_factors
     for k, v in enumerate(RINGS):
@@ -268,7 +292,9 @@ def test_robust_over_severity_and_permeability_one_batch():
         mpa, ffr = np.asarray(mpa), np.asarray(ffr)
         assert np.all(np.diff(mpa) >= -1e-9), (conv.name, mpa)
         assert np.all(np.diff(ffr[:, 1]) <= 1e-9), (conv.name, ffr)  # ring at vessel 6
-        assert np.all(ffr > 0) and np.all(ffr <= 1.0 + 1e-9)
+        # Static FFR: total-pressure junctions recover a little pressure where a
+        # daughter is slower than its parent (≤ the dynamic pressure, ~1e-3 here).
+        assert np.all(ffr > 0) and np.all(ffr <= 1.0 + (2e-3 if conv is CONSISTENT else 1e-9))
     assert len(traces) == 2  # one per convention (static), not per member or batch
 
 
@@ -414,3 +440,35 @@ def test_mmhg_units_of_ffr_include_the_print_offset():
     p = np.asarray(sol.p_mean) / MMHG + 2.22605
     want = [p[0, d] / p[2, v] for _, v, d in rows]
     np.testing.assert_allclose(np.asarray(lesion_ffr(model, sol)), want, rtol=1e-12)
+
+
+@pytest.mark.parametrize("lossy", [False, True])
+def test_total_pressure_offsets_make_total_pressure_continuous(lossy):
+    """With offsets ½ρu_b² the junction's branch pressures satisfy
+    p_b + ½ρu_b² = P (plain) or = P − Δp for the daughters (lesion), at n+1 and n+½."""
+    from cte_jax.junctions import area_of_pressure
+
+    rng = np.random.default_rng(5)
+    kw = _junction_arrays(rng, 4, 3)
+    sign = jnp.asarray([1.0, -1.0, -1.0])
+    rho = 1.055
+    u = kw["q_old"] / kw["a_old"]
+    off = 0.5 * rho * u * u
+    z = jnp.zeros(4)
+    loss = RingLoss(z + 50.0, z + 0.5, z, half_step=False) if lossy else None
+    q1, a1, p, ph, res, _ = solve_junctions(
+        **kw, sign=sign, rho=rho, dt=2e-4, p_guess=jnp.full(4, 1500.0),
+        ph_guess=jnp.full(4, 1500.0), n_iter=12, loss=loss, offset=off,
+    )  # fmt: skip
+    assert float(jnp.max(res)) < 1e-9
+    # Static pressure of each branch from its new area (eq. 7): p_b = P − off_b − Δp.
+    s = jnp.sqrt(a1 / kw["a0"])
+    p_b = (4.0 / 3.0) * kw["ehr"] * (s - 1.0)
+    dp = jnp.zeros((4, 3))
+    if lossy:
+        par_a = a1[:, 0]
+        d1 = loss(q1[:, 0], par_a, kw["q_old"][:, 0], 2e-4)[0]
+        dp = dp.at[:, 1:].set(d1[:, None])
+    np.testing.assert_allclose(np.asarray(p_b + off + dp), np.asarray(p)[:, None] * np.ones(3),
+                               rtol=1e-10, atol=1e-7)  # fmt: skip
+    assert area_of_pressure(p_b, kw["a0"], kw["ehr"])[0].shape == a1.shape
