@@ -53,15 +53,18 @@ from .outlets import Outlet
 from .scenarios import CITATION, Case, Lesion, build_case
 from .solver import Solution, SolverSettings, simulate
 
-DEFAULT_RING_VESSELS: tuple[int, ...] = (10, 11, 13, 16, 20, 21, 30, 32, 39)
+DEFAULT_RING_VESSELS: tuple[int, ...] = (19, 21, 24, 27, 29, 33, 35, 38, 40)
 """Ring-lesion sites of the built-in network ([`default_network`][cte_jax.default_network]):
-nine segmental (generation 3) and subsegmental (generation 4) arteries whose outlets
-are bifurcations, four in the left lung and five in the right."""
+nine subsegmental (generation 4) arteries whose outlets are bifurcations, four in the
+left lung and five in the right."""
 
-DEFAULT_WEB_VESSELS: tuple[int, ...] = (15, 19, 22, 27, 28, 29, 31, 37, 40, 44, 66)
-"""Web-lesion sites of the built-in network: eleven segmental and subsegmental
-arteries (generations 3–5), five left and six right; three of them lie below a ring
-lesion, as in the paper's network."""
+DEFAULT_WEB_VESSELS: tuple[int, ...] = (42, 43, 44, 50, 57, 61, 66, 69, 70, 71, 76)
+"""Web-lesion sites of the built-in network: eleven subsegmental arteries (generation
+5), five left and six right; three of them (42, 69, 70) lie below a ring lesion, as in
+the paper's network. Together the 20 lesions obstruct 59 of the 100 outlets (the
+downstream set of cases b–d), the reference network's 20 obstruct 74 of 114: placed
+higher (generations 3–4, 98 of 100 outlets obstructed) they left case (b) almost no
+unobstructed tree, ≈ 58 mmHg mean and no periodic state in 20 periods."""
 
 
 def default_lesions(
