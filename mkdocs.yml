@@ -50,3 +50,4 @@ nav:
   - Conventions: conventions.md
   - Command line: cli.md
   - Example notebooks: notebooks.md
+  - Gallery: gallery.md
