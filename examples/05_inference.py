@@ -41,7 +41,7 @@ if SMALL:
     steps = 8192
     cm = case_model(build_case(net, "d", lesions), inflow=inflow, steps_per_period=steps)
     settings = SolverSettings(steps_per_period=steps, samples_per_period=32, block_samples=16,
-                              fixed_periods=3)
+                              fixed_periods=2)
 else:
     steps = 16384
     cm = scenario("d", steps_per_period=steps)
@@ -50,7 +50,10 @@ else:
 ps = case_parameters(cm, ("severity", "z_trm"), steps_per_period=steps)
 names = ["severity[0]", "z_trm[downstream]", "z_trm[other]"]
 idx = select_parameters(ps, names)
-truth = ps.theta0[idx] * np.array([0.9, 0.5, 2.0])
+# On the small network Z_trm ≲ 1e9 g cm⁻⁴ s⁻¹ (the case's nominal 1e8) barely reaches the
+# MPA (×2 moves mPAP by ~0.01 mmHg): it is fitted around 1e10 there, where it is identifiable.
+start = ps.theta0[idx] if not SMALL else np.array([ps.theta0[idx[0]], 1e10, 1e10])
+truth = start * np.array([0.9, 0.5, 2.0])
 
 # %% [markdown]
 # ## Synthetic measurements
@@ -70,8 +73,8 @@ print({k: float(np.mean(v[0])) for k, v in measurements.items()})
 # %%
 residual, targets, _ = make_fit_problem(prob, idx, measurements)
 lower = np.array([0.0, 1e5, 1e5])
-upper = np.array([0.99, 1e10, 1e10])
-res = fit(residual, ps.theta0[idx], bounds=(lower, upper), scale_covariance=False, max_steps=64)
+upper = np.array([0.99, 1e12, 1e12])
+res = fit(residual, start, bounds=(lower, upper), scale_covariance=False, max_steps=64)
 print(res.summary(names))
 z = (res.theta - truth) / res.standard_errors
 for nm, tr, est, se, zz in zip(names, truth, res.theta, res.standard_errors, z):

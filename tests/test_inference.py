@@ -242,3 +242,21 @@ def test_targets_validation():
     np.testing.assert_allclose(
         np.asarray(t.residuals({"a": 3.0, "w": jnp.ones(4)})), [2, 0.5, 0.5, 0.5, 0.5]
     )
+
+
+def test_covariance_is_scale_free_for_parameters_decades_apart():
+    """A linear model whose parameters differ by 1e11 in scale (a severity ~1 next to a
+    Z_trm ~1e8): all three directions are identifiable, so the rank is 3 and the
+    standard errors are the exact √diag((AᵀA)⁻¹) (unit residual variance)."""
+    rng = np.random.default_rng(11)
+    a = rng.normal(size=(40, 3)) * np.array([1.0, 1e-11, 1e-5])
+    truth = np.array([0.7, 3e10, 2e4])
+    y = a @ truth + rng.normal(size=40)
+
+    def lin(theta, data):
+        return jnp.asarray(a) @ theta - data
+
+    r = fit(lin, truth * 1.1, args=jnp.asarray(y), scale_covariance=False)
+    exact = np.sqrt(np.diag(np.linalg.inv(a.T @ a)))
+    assert r.rank == 3
+    np.testing.assert_allclose(np.asarray(r.standard_errors), exact, rtol=1e-6)

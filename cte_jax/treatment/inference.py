@@ -35,7 +35,8 @@ In the unconstrained space Σ_u = s²(J_uᵀJ_u)⁻¹ with J_u = J·D, D = diag(
 and the delta method gives back Σ_θ = D Σ_u D — for the Gauss–Newton
 approximation the two routes agree exactly, so Σ_θ is computed directly in θ
 (stable also where D → 0 near a bound) and Σ_u = D⁻¹ Σ_θ D⁻¹ is reported too.
-(JᵀJ)⁻¹ is a pseudo-inverse by SVD (singular values below `rcond`·σ_max dropped),
+(JᵀJ)⁻¹ is a pseudo-inverse by SVD of J with unit-norm columns (scale-free; singular
+values below `rcond`·σ_max dropped),
 so unidentifiable directions show as `rank` < p and are not silently inverted.
 Standard errors are √diag Σ_θ, the correlation matrix Σ_ij/(SE_i SE_j).
 [`FitResult.intervals`][cte_jax.treatment.inference.FitResult.intervals] gives
@@ -248,7 +249,7 @@ class FitResult:
         residual_variance: s² used to scale the covariance (‖r‖²/(m − p), or 1).
         dof: m − p.
         rank: Numerical rank of J (p when every parameter is identifiable).
-        condition_number: σ_max/σ_min of J (∞ if rank-deficient).
+        condition_number: σ_max/σ_min of J with unit-norm columns (scale-free; ∞ if rank-deficient).
         gradient_norm: ‖Jᵀr‖∞ at θ̂ (≈ 0 at an interior minimum).
         at_bound: Per parameter, whether dθ/du < 1e-6·(dθ/du at a mid-point),
             i.e. the estimate sits against a bound and its Laplace interval is
@@ -403,7 +404,7 @@ def fit(
         max_steps: Maximum Levenberg–Marquardt steps.
         jacobian: Jacobian for the covariance by forward (`"fwd"`, p JVPs: the
             right choice for few parameters) or reverse mode (`"rev"`, m VJPs).
-        rcond: Relative cut-off of singular values of J in the pseudo-inverse.
+        rcond: Relative cut-off of singular values of J (columns scaled to unit norm) in the pseudo-inverse.
 
     Returns:
         A [`FitResult`][cte_jax.treatment.inference.FitResult]. A fit that did not
@@ -439,11 +440,18 @@ def fit(
     chi2 = float(r @ r)
     dof = m - p
     s2 = chi2 / dof if (scale_covariance and dof > 0) else 1.0
-    U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    # Equilibrate the columns before the SVD: parameters of very different scales
+    # (a severity ~1 next to Z_trm ~1e8 g cm⁻⁴ s⁻¹) give singular values many decades
+    # apart, and a cut-off relative to the largest would drop well-determined
+    # directions and report ~0 variance for them. cov = C (J_cᵀ J_c)⁺ C, J_c = J C,
+    # is the same matrix for full rank; rcond then judges conditioning, not units.
+    cnorm = np.linalg.norm(J, axis=0)
+    col = np.where(cnorm > 0, 1.0 / np.where(cnorm > 0, cnorm, 1.0), 1.0)
+    U, sv, Vt = np.linalg.svd(J * col[None, :], full_matrices=False)
     keep = sv > rcond * (sv[0] if sv.size and sv[0] > 0 else 1.0)
     rank = int(np.sum(keep))
     inv_s2 = np.where(keep, 1.0 / np.where(keep, sv, 1.0) ** 2, 0.0)
-    cov = s2 * (Vt.T * inv_s2) @ Vt
+    cov = s2 * col[:, None] * ((Vt.T * inv_s2) @ Vt) * col[None, :]
     cov = 0.5 * (cov + cov.T)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
