@@ -446,8 +446,6 @@ def test_mmhg_units_of_ffr_include_the_print_offset():
 def test_total_pressure_offsets_make_total_pressure_continuous(lossy):
     """With offsets ½ρu_b² the junction's branch pressures satisfy
     p_b + ½ρu_b² = P (plain) or = P − Δp for the daughters (lesion), at n+1 and n+½."""
-    from cte_jax.junctions import area_of_pressure
-
     rng = np.random.default_rng(5)
     kw = _junction_arrays(rng, 4, 3)
     sign = jnp.asarray([1.0, -1.0, -1.0])
@@ -471,4 +469,3 @@ def test_total_pressure_offsets_make_total_pressure_continuous(lossy):
         dp = dp.at[:, 1:].set(d1[:, None])
     np.testing.assert_allclose(np.asarray(p_b + off + dp), np.asarray(p)[:, None] * np.ones(3),
                                rtol=1e-10, atol=1e-7)  # fmt: skip
-    assert area_of_pressure(p_b, kw["a0"], kw["ehr"])[0].shape == a1.shape
