@@ -185,7 +185,8 @@ def run_config(name: str, shared: Path, repeat: int) -> dict:
     return out
 
 
-def run_grad(name: str, shared: Path, periods: int, repeat: int) -> dict:
+def run_grad(name: str, shared: Path, periods: int, repeat: int, checkpoint: str = "two-level",
+             samples: int = 1024) -> dict:
     """Forward and reverse mode through `periods` fixed periods (fast outlet)."""
     import equinox as eqx
     import jax
@@ -199,7 +200,9 @@ def run_grad(name: str, shared: Path, periods: int, repeat: int) -> dict:
     inp, inflow = _setup(shared)
     par = inp.parameters
     steps = 16384
-    settings = SolverSettings(steps_per_period=steps, fixed_periods=periods)
+    settings = SolverSettings(steps_per_period=steps, fixed_periods=periods,
+                              samples_per_period=samples,
+                              checkpoint=True if checkpoint == "two-level" else checkpoint)
     outlet0 = _outlet(inp, inflow, steps)
     model0 = reference_model(inp, inflow, steps_per_period=steps, outlet=outlet0)
     if name == "grad_solver":
@@ -243,6 +246,8 @@ def run_grad(name: str, shared: Path, periods: int, repeat: int) -> dict:
     return {
         "config": name,
         "periods": periods,
+        "checkpoint": checkpoint,
+        "samples_per_period": samples,
         "forward_s": min(tf),
         "grad_s": min(tg),
         "forward_s_all": tf,
@@ -267,6 +272,10 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", default=None, help=f"subset of {list(CONFIGS)}")
     ap.add_argument("--grad", action="store_true")
     ap.add_argument("--grad-periods", type=int, default=7)
+    ap.add_argument("--grad-checkpoint", choices=("two-level", "samples"), default="two-level",
+                    help="SolverSettings.checkpoint of the gradient runs")
+    ap.add_argument("--grad-samples", type=int, default=1024,
+                    help="samples per period of the gradient runs")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--json", default=None, help="write all results to this file")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -276,7 +285,8 @@ def main() -> None:
         if args.child in CONFIGS:
             res = run_config(args.child, shared, args.repeat)
         else:
-            res = run_grad(args.child, shared, args.grad_periods, args.repeat)
+            res = run_grad(args.child, shared, args.grad_periods, args.repeat,
+                           args.grad_checkpoint, args.grad_samples)
         print("RESULT " + json.dumps(res), flush=True)
         return
     import jax
@@ -293,7 +303,8 @@ def main() -> None:
     os.environ["CTE_BENCH_DIR"] = tmp
     for name in names:
         cmd = [sys.executable, __file__, "--child", name, "--shared", str(shared),
-               "--repeat", str(args.repeat), "--grad-periods", str(args.grad_periods)]
+               "--repeat", str(args.repeat), "--grad-periods", str(args.grad_periods),
+               "--grad-checkpoint", args.grad_checkpoint, "--grad-samples", str(args.grad_samples)]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
         if proc.returncode or not line:

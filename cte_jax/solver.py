@@ -82,8 +82,13 @@ class SolverSettings:
         cfl_max: Largest admissible Courant number (|u| + c)Δt/h.
         block_samples: Samples per checkpointed block (must divide
             samples_per_period).
-        checkpoint: Checkpoint blocks and samples (two-level) so that reverse mode
-            stores only block and sample boundaries.
+        checkpoint: Rematerialisation for reverse mode. `True` (two-level): blocks
+            and samples are checkpointed, the tape holds block boundaries plus one
+            block's sample boundaries and one sample's steps (least memory; the
+            backward sweep recomputes each period twice). `"samples"`: only samples
+            are checkpointed, the tape holds every sample boundary of the run
+            (memory ∝ periods × samples_per_period × state; one recomputation
+            fewer). `False`: nothing (every step's residuals are stored).
         progress: Optional host callback `f(period, sse_mmhg2)` called after each
             period (via `jax.debug.callback`; for progress bars, not under vmap).
     """
@@ -99,7 +104,7 @@ class SolverSettings:
     newton_rtol: float = 1e-8
     cfl_max: float = 1.0
     block_samples: int = 32
-    checkpoint: bool = True
+    checkpoint: bool | str = True
     progress: Callable[[int, float], None] | None = None
 
     def __post_init__(self):
@@ -117,6 +122,10 @@ class SolverSettings:
             )
         if self.max_periods < 1:
             raise ValueError("max_periods must be ≥ 1")
+        if self.checkpoint not in (True, False, "samples"):
+            raise ValueError(
+                f"checkpoint must be True, False or 'samples', got {self.checkpoint!r}"
+            )
         if self.fixed_periods is not None and self.fixed_periods < 1:
             raise ValueError("fixed_periods must be ≥ 1")
         if self.junction_iters < 1 or self.outlet_iters < 1 or self.lesion_iters < 1:
@@ -725,7 +734,7 @@ def _period_runner(model: Model, settings: SolverSettings, lay: _Layout):
         st = jax.lax.scan(lambda s, _: (step(s, ctx), None), st, None, length=n_sub)[0]
         return st, record(st)
 
-    if settings.checkpoint:
+    if settings.checkpoint is not False:
         sample_fn = jax.checkpoint(sample_fn)
 
     def block_fn(st, _):
@@ -735,7 +744,7 @@ def _period_runner(model: Model, settings: SolverSettings, lay: _Layout):
         )
         return end(st, ctx), rec
 
-    if settings.checkpoint:
+    if settings.checkpoint is True:
         block_fn = jax.checkpoint(block_fn)
 
     def period_fn(st):

@@ -292,3 +292,32 @@ def test_relaxation_subproblem_against_scipy_lp_and_kkt():
     assert np.all(grad[x >= hi - 1e-6] + lam <= 1e-5)
     d = x - w
     assert q.predicted == pytest.approx(-(g @ d + 0.5 * d @ B @ d), rel=1e-9)
+
+
+def test_rank_among_a_bpa_results_file(tmp_path):
+    """`select --exhaustive-results`: J per row from the metric columns, failed rows not
+    ranked, rank = 1 + rows strictly better, clear errors for a wrong file."""
+    from cte_jax.commands.select import comparison_with_results
+
+    rows = ["treatment,lesion_1,lesion_2,ok,status,mpap,r_mpa",
+            "0,0,1,1,0,20.0,0.9", "1,0,2,1,0,18.0,0.8", "2,1,2,0,3,nan,nan",
+            "3,0,3,1,0,19.0,1.0", "4,1,3,1,0,21.0,0.7"]
+    f = tmp_path / "bpa_results.csv"
+    f.write_text("\n".join(rows) + "\n")
+    m0 = {"mpap": 25.0, "r_mpa": 1.0}
+    c = comparison_with_results((3, 0), 2.5, {"mpap": 1.0}, m0, f)
+    assert c["rank"] == 2 and c["exhaustive_indices"] == [0, 2]
+    assert c["exhaustive_simulations"] == 4 and c["simulations_saved"] == 1.5
+    np.testing.assert_allclose(c["selected_objective_in_results"], 19.0 / 25.0)
+    np.testing.assert_allclose(c["objective_gap"], 1.0 / 25.0)
+    # a second metric changes the order: J = mpap/25 + 2 r_mpa
+    c = comparison_with_results((1, 3), 1.0, {"mpap": 1.0, "r_mpa": 2.0}, m0, f)
+    assert c["rank"] == 1 and c["exhaustive_indices"] == [1, 3]
+    with pytest.raises(ValueError, match="failed"):
+        comparison_with_results((1, 2), 1.0, {"mpap": 1.0}, m0, f)
+    with pytest.raises(ValueError, match="no row"):
+        comparison_with_results((2, 3), 1.0, {"mpap": 1.0}, m0, f)
+    with pytest.raises(ValueError, match="missing"):
+        comparison_with_results((0, 1), 1.0, {"kl": 1.0}, {"kl": 1.0}, f)
+    with pytest.raises(ValueError, match="lesion_2 present"):
+        comparison_with_results((0,), 1.0, {"mpap": 1.0}, m0, f)

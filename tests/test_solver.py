@@ -254,6 +254,25 @@ def test_grad_matches_central_differences():
         assert abs(float(g[i]) - float(fd)) <= 1e-4 * abs(float(fd)), (i, g[i], fd)
 
 
+def test_checkpoint_modes_give_the_same_gradient():
+    """Two-level and sample-only rematerialisation differ in memory and time only."""
+    base = small_model()
+    s = SolverSettings(steps_per_period=2048, samples_per_period=64, block_samples=16,
+                       fixed_periods=1)
+
+    def mpa(ehr, settings):
+        m = eqx.tree_at(lambda m: m.ehr, base, ehr)
+        return jnp.mean(simulate(m, settings=settings).p[:, 1, 0]) / MMHG
+
+    grads = [np.asarray(jax.jit(jax.grad(lambda e, c=c: mpa(e, s.replace(checkpoint=c))))(base.ehr))
+             for c in (True, "samples")]
+    assert np.all(np.isfinite(grads[0])) and np.max(np.abs(grads[0])) > 0
+    for g in grads[1:]:
+        np.testing.assert_allclose(g, grads[0], rtol=1e-10, atol=1e-12 * np.max(np.abs(grads[0])))
+    with pytest.raises(ValueError, match="checkpoint"):
+        s.replace(checkpoint="blocks")
+
+
 # ------------------------------------------------------------------ validity checks
 
 

@@ -363,6 +363,27 @@ def test_sharded_equals_unsharded(tmp_path, weights):
     assert one.splitlines()[0] == two.splitlines()[0] and len(one.splitlines()) == 102
 
 
+def test_cli_cpu_devices_split_the_cpu_before_jax_starts(capsys):
+    """`cte-jax bpa --cpu-devices N` gives N CPU devices in a fresh process; in a process
+    whose backend already runs it keeps the devices and says why; N < 0 is refused."""
+    from cte_jax.commands import bpa as bpa_cmd
+    from cte_jax.commands._common import CommandError
+
+    script = ("import jax\nfrom cte_jax.commands.bpa import _use_cpu_devices\n"
+              "_use_cpu_devices(3)\nprint(len(jax.devices('cpu')))")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.split()[-1] == "3"
+    have = len(jax.devices("cpu"))  # this process's backend is running
+    bpa_cmd._use_cpu_devices(have + 2)
+    assert len(jax.devices("cpu")) == have
+    assert "needs a fresh process" in capsys.readouterr().err
+    with pytest.raises(CommandError, match="--cpu-devices"):
+        bpa_cmd._use_cpu_devices(-1)
+
+
 # --------------------------------------------------------------------- ranking
 
 

@@ -14,7 +14,8 @@ $$J(w) = \\sum_c a_c\\, \\frac{m_c(w)}{m_c(0)},\\qquad c \\in \\{\\text{mpap}, \
 cvxpy/HiGHS, rounding, gradient-informed swaps); `milp`, `greedy`, `greedy_eval`
 and `exhaustive` are the variants and baselines. `--compare-exhaustive` also
 evaluates all C(n, k) treatments and reports the rank of the selection and the
-simulations saved.
+simulations saved; `--exhaustive-results bpa_results.csv` ranks it among the rows of a
+`cte-jax bpa` search of the same case instead (no extra simulations).
 
 Writes `selection.json` (chosen lesions, objective, counts of simulations and
 gradients, simulation equivalents, message), `trajectory.csv` (SCP iterations),
@@ -75,6 +76,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cap on forward simulations of the selection")
     p.add_argument("--compare-exhaustive", action="store_true",
                    help="also evaluate all C(n, k) treatments: rank and simulations saved")
+    p.add_argument("--exhaustive-results", metavar="CSV",
+                   help="bpa_results.csv of `cte-jax bpa` on the same case (all k-subsets): "
+                   "rank the selection among its rows instead of re-simulating them")
     p.add_argument("--out", metavar="DIR",
                    help="write selection.json, trajectory.csv, candidates.csv, selection.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
@@ -174,6 +178,12 @@ def run(args: argparse.Namespace) -> int:
         "relaxed_w": res.w_relaxed, "relaxed_objective": res.relaxed_objective,
     })  # fmt: skip
     exh = None
+    if args.exhaustive_results:
+        try:
+            summary.update(comparison_with_results(res.indices, res.simulation_equivalents,
+                                                   args.objective, m0, args.exhaustive_results))
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
     if args.compare_exhaustive and method != "exhaustive":
         exh = exhaustive_search(treatment_objective, args.k, n, args=oargs, batch_size=32)
         summary.update(comparison(res, exh))
@@ -203,9 +213,10 @@ def run(args: argparse.Namespace) -> int:
               f"J = {res.objective:.6g}; {res.n_objective_evals} simulations + "
               f"{res.n_gradient_evals} gradients = {res.simulation_equivalents:g} "
               f"simulation equivalents of C({n},{args.k}) = {total}")
-        if exh is not None:
-            print(f"exhaustive optimum {list(exh.indices)} J = {exh.objective:.6g}; "
-                  f"rank of the selection {summary['rank']} of {total}")
+        if exh is not None or args.exhaustive_results:
+            print(f"exhaustive optimum {summary['exhaustive_indices']} "
+                  f"J = {summary['exhaustive_objective']:.6g}; "
+                  f"rank of the selection {summary['rank']} of {summary['exhaustive_simulations']}")
     return 0
 
 
@@ -219,6 +230,55 @@ def comparison(res, exh) -> dict:
         "exhaustive_simulations": exh.n_objective_evals,
         "simulations_saved": exh.n_objective_evals - res.simulation_equivalents,
         "fraction_of_exhaustive": res.simulation_equivalents / exh.n_objective_evals,
+    }  # fmt: skip
+
+
+def comparison_with_results(
+    indices, simulation_equivalents: float, weights: dict[str, float], m0: dict[str, float],
+    path,
+) -> dict:
+    """Rank of a selection among the rows of a `cte-jax bpa` results file.
+
+    Each row's objective is J = Σ_c a_c m_c / m_c(0) from its metric columns, with this
+    selection's untreated metrics m_c(0); failed rows are not ranked. The rank counts
+    the rows strictly better than the row of the selected lesion set.
+
+    Raises:
+        ValueError: for an unreadable file, a missing metric or lesion column, or a
+            file without the selected lesion set.
+    """
+    from ..treatment.search import SearchError, read_results_csv
+
+    try:
+        tab = read_results_csv(path)
+    except SearchError as exc:
+        raise ValueError(str(exc)) from None
+    k = len(indices)
+    cols = [f"lesion_{j + 1}" for j in range(k)]
+    missing = [c for c in cols + list(weights) if c not in tab]
+    if missing or f"lesion_{k + 1}" in tab:
+        raise ValueError(f"{path}: not a results file of {k}-lesion treatments with the "
+                         f"objective's metrics (missing {missing or 'nothing'}; "
+                         f"lesion_{k + 1} present: {f'lesion_{k + 1}' in tab})")
+    les = np.sort(np.stack([tab[c] for c in cols], axis=1), axis=1)
+    J = sum(a * tab[c] / m0[c] for c, a in weights.items())
+    J = np.where(tab["ok"] & np.isfinite(J), J, np.nan)
+    hit = np.flatnonzero(np.all(les == np.sort(np.asarray(indices)), axis=1))
+    if hit.size == 0:
+        raise ValueError(f"{path}: no row treats lesions {sorted(indices)}")
+    j_sel = float(J[hit[0]])
+    if not np.isfinite(j_sel):
+        raise ValueError(f"{path}: the row of lesions {sorted(indices)} failed")
+    n_ok = int(np.sum(np.isfinite(J)))
+    best = int(np.nanargmin(J))
+    rank = int(np.sum(J < j_sel - 1e-12 * max(1.0, abs(j_sel)))) + 1
+    return {
+        "exhaustive_source": str(path), "exhaustive_indices": [int(x) for x in les[best]],
+        "exhaustive_objective": float(J[best]), "selected_objective_in_results": j_sel,
+        "rank": rank, "objective_gap": j_sel - float(J[best]),
+        "exhaustive_simulations": n_ok,
+        "simulations_saved": n_ok - simulation_equivalents,
+        "fraction_of_exhaustive": simulation_equivalents / n_ok,
     }  # fmt: skip
 
 
