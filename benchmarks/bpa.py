@@ -47,6 +47,11 @@ def main() -> None:
     ap.add_argument("--max-periods", type=int, default=8,
                     help="cap of the warm-started convergence loop")
     ap.add_argument("--no-recompute", action="store_true")
+    ap.add_argument("--fixed-periods", type=int, nargs="*", default=[],
+                    help="also run the chunk with these numbers of fixed warm periods (what "
+                    "`cte-jax bpa --fixed-periods` does) and compare with the converged chunk")
+    ap.add_argument("--rows", default=None,
+                    help="comma-separated rows of C(n, 3) to run (default the first --chunk)")
     args = ap.parse_args()
 
     import jax.numpy as jnp
@@ -91,9 +96,12 @@ def main() -> None:
     res["pre_treatment_mpap"] = float(pre.p_mean_mmhg()[1, cm.model.network.topology.root])
     init = pre.final_state
     w_all = combination_weights(lesion_combinations(n, 3), n)
-    w = jnp.asarray(w_all[: args.chunk])
+    rows = ([int(r) for r in args.rows.split(",")] if args.rows else list(range(args.chunk)))
+    args.chunk = len(rows)
+    res["rows"] = rows
+    w = jnp.asarray(w_all[rows])
 
-    def timed_batch(p, label):
+    def timed_batch(p, label, settings=settings):
         fn = jax.jit(bpa.make_batch_metrics(p, settings, initial=init))
         t0 = time.perf_counter()
         comp = fn.lower(w).compile()
@@ -112,16 +120,30 @@ def main() -> None:
     out = timed_batch(plan, "batch")
     _log(f"batch done: {res['batch_run_s']:.1f} s")
     res["batch_mpap"] = np.asarray(out["mpap"]).tolist()
+    for fp in args.fixed_periods:
+        fixed = SolverSettings(steps_per_period=args.steps, fixed_periods=fp)
+        out_f = timed_batch(plan, f"fixed{fp}", fixed)
+        for key in ("mpap", "r_mpa", "p_sys", "ffr"):
+            d = np.abs(np.asarray(out_f[key]) - np.asarray(out[key]))
+            res[f"fixed{fp}_vs_converged_max_abs_d{key}"] = float(np.max(d))
+        dm = np.asarray(out["mpap"]) - np.asarray(out["mpap"])[0]
+        df = np.asarray(out_f["mpap"]) - np.asarray(out_f["mpap"])[0]
+        res[f"fixed{fp}_vs_converged_max_abs_d_relative_mpap"] = float(np.max(np.abs(df - dm)))
+        res[f"fixed{fp}_mpap"] = np.asarray(out_f["mpap"]).tolist()
+        res[f"fixed{fp}_order"] = np.argsort(np.asarray(out_f["mpap"])).tolist()
+        _log(f"fixed {fp} done: {json.dumps({k: v for k, v in res.items() if 'fixed' in k})}")
+    res["converged_order"] = np.argsort(np.asarray(out["mpap"])).tolist()
     # one at a time: the same treated models through a jitted simulate
     def treated(b):  # the same treated model and rescaled warm start as the batch member
         m = bpa.treated_model(plan, w[b])
         return m, bpa.rescale_state(plan, m, init)
 
-    f1 = jax.jit(lambda m, s0: simulate(m, settings=settings, initial=s0))
-    t0 = time.perf_counter()
-    comp = f1.lower(*treated(0)).compile()
-    res["single_compile_s"] = time.perf_counter() - t0
     times, diffs, stat = [], [], []
+    if args.single:
+        f1 = jax.jit(lambda m, s0: simulate(m, settings=settings, initial=s0))
+        t0 = time.perf_counter()
+        comp = f1.lower(*treated(0)).compile()
+        res["single_compile_s"] = time.perf_counter() - t0
     for b in range(args.single):
         m, s0 = treated(b)
         t0 = time.perf_counter()
@@ -131,8 +153,8 @@ def main() -> None:
         diffs.append(abs(float(sol.p_mean_mmhg()[1, m.network.topology.root]) - res["batch_mpap"][b]))
     res["single_run_s"] = times
     res["single_status_periods"] = stat
-    res["single_per_treatment_s"] = float(np.mean(times))
-    res["single_vs_batch_max_abs_dmpap"] = max(diffs)
+    res["single_per_treatment_s"] = float(np.mean(times)) if times else float("nan")
+    res["single_vs_batch_max_abs_dmpap"] = max(diffs) if diffs else float("nan")
     if not args.no_recompute:
         p2 = bpa.make_plan(cm, outlet_mode="recompute")
         out2 = timed_batch(p2, "recompute")

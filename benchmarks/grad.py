@@ -18,7 +18,8 @@ outputs, `memory_analysis()`: the run's own memory) and the machine's load avera
 
 Usage:
     python benchmarks/grad.py [--shared ../shared] [--builtin] [--periods 2]
-        [--steps 16384] [--samples 256] [--repeat 2] [--json out.json]
+        [--steps 16384] [--samples 256] [--checkpoint two-level|samples] [--repeat 2]
+        [--json out.json]
 """
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ def _part(opts) -> dict:
     t_build = time.perf_counter() - t0
     block = 32 if opts.samples % 32 == 0 else 1
     settings = SolverSettings(steps_per_period=opts.steps, samples_per_period=opts.samples,
-                              block_samples=block, fixed_periods=opts.periods)
+                              block_samples=block, fixed_periods=opts.periods,
+                              checkpoint=True if opts.checkpoint == "two-level" else opts.checkpoint)
     ps = case_parameters(cm, ("severity", "k_perm"))
     prob = SensitivityProblem(ps, settings)
     th = jnp.asarray(ps.theta0)
@@ -89,14 +91,16 @@ def _part(opts) -> dict:
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(th))
     t_first = time.perf_counter() - t0
-    best = float("inf")
+    best = best_cpu = float("inf")
     for _ in range(opts.repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = jax.block_until_ready(fn(th))
         best = min(best, time.perf_counter() - t0)
+        best_cpu = min(best_cpu, time.process_time() - c0)
     res = {"part": opts.part, "network": where, "n_vessels": cm.model.n_vessels,
            "n_parameters": ps.size, "build_s": t_build, "compile_s": t_compile,
-           "first_call_s": t_first, "run_s": best, "peak_rss_mb": _peak_rss_mb(),
+           "first_call_s": t_first, "run_s": best, "run_cpu_s": best_cpu,
+           "checkpoint": opts.checkpoint, "peak_rss_mb": _peak_rss_mb(),
            "peak_rss_after_compile_mb": rss_compile, "xla_buffers_mb": temp_mb,
            "load_avg_1min": os.getloadavg()[0]}
     if opts.part == "forward":
@@ -116,6 +120,8 @@ def main() -> None:
     ap.add_argument("--periods", type=int, default=2, help="fixed periods (default 2)")
     ap.add_argument("--steps", type=int, default=16384, help="steps per period (16384)")
     ap.add_argument("--samples", type=int, default=256, help="samples per period (256)")
+    ap.add_argument("--checkpoint", choices=("two-level", "samples"), default="two-level",
+                    help="SolverSettings.checkpoint (default two-level)")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--json", default=None)
     ap.add_argument("--part", choices=("forward", "grad"), default=None, help=argparse.SUPPRESS)
@@ -127,7 +133,8 @@ def main() -> None:
     for part in ("forward", "grad"):
         cmd = [sys.executable, __file__, "--part", part, "--shared", opts.shared, "--periods",
                str(opts.periods), "--steps", str(opts.steps), "--samples", str(opts.samples),
-               "--repeat", str(opts.repeat)] + (["--builtin"] if opts.builtin else [])
+               "--repeat", str(opts.repeat), "--checkpoint", opts.checkpoint]
+        cmd += ["--builtin"] if opts.builtin else []
         p = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if p.returncode:
             sys.exit(f"{part} failed:\n{p.stderr[-3000:]}")
@@ -140,11 +147,13 @@ def main() -> None:
               f"{r['xla_buffers_mb'] or float('nan'):.0f} MiB (load {r['load_avg_1min']:.1f})")
     f, g = results["forward"], results["grad"]
     ratio = g["run_s"] / f["run_s"]
+    ratio_cpu = g["run_cpu_s"] / f["run_cpu_s"]
     print(f"gradient of mPAP w.r.t. {g['n_parameters']} lesion parameters: {ratio:.2f}x the "
-          f"forward run (goal <= 5x), XLA buffers {g['xla_buffers_mb'] or float('nan'):.0f} MiB, "
+          f"forward run wall, {ratio_cpu:.2f}x CPU (goal <= 5x; {opts.checkpoint}), XLA buffers {g['xla_buffers_mb'] or float('nan'):.0f} MiB, "
           f"peak RSS {g['peak_rss_mb']:.0f} MiB (goal <= 2048 MiB); "
           f"mPAP forward {f['mpap_mmhg']:.6f} vs grad pass {g['mpap_mmhg']:.6f} mmHg")
     results["ratio"] = ratio
+    results["ratio_cpu"] = ratio_cpu
     if opts.json:
         Path(opts.json).write_text(json.dumps(results, indent=2) + "\n")
 
