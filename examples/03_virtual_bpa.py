@@ -24,9 +24,10 @@
 #
 # **Size switch.** `full` (default): the built-in 197-vessel network, case d with its
 # 20 default lesions, all C(20, 3) = 1140 treatments at the reference Δt = T/16384,
-# each warm-started and run through the convergence loop (≤ 10 periods). Expected
-# cost: **~10 h on a 2-core CPU** (31–45 s per treatment measured on the 226-vessel
-# reference network, benchmarks/README.md "Virtual BPA search"); far less on an
+# each warm-started and run for two periods (which agree with the convergence loop to
+# 1.3e-3 mmHg, benchmarks/README.md "Virtual BPA search"), sharded over one JAX CPU
+# device per core. Expected cost: **about an hour on a 2-core CPU** (the same search
+# on the 237-vessel reference network: see benchmarks/README.md); far less on an
 # accelerator. The search writes resumable chunks to `$CTE_JAX_EXAMPLE_OUT/bpa_search/`:
 # interrupted, the notebook continues where it stopped.
 # `CTE_JAX_EXAMPLE_SIZE=small` (the tests, well under 2 min): the 15-vessel synthetic
@@ -43,6 +44,12 @@ import time
 from pathlib import Path
 
 import jax
+
+if os.environ.get("CTE_JAX_EXAMPLE_SIZE", "full") != "small":
+    try:  # one JAX device per core, so that the batch uses every core (docs/bpa.md)
+        jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+    except RuntimeError:  # JAX already running (a re-executed cell): keep its devices
+        pass
 import jax.numpy as jnp
 import matplotlib
 
@@ -127,7 +134,7 @@ else:
     cm = scenario("d", base, lesions, steps_per_period=steps)
     lungs = default_lung_points()
     pre_settings = SolverSettings(steps_per_period=steps, max_periods=20)
-    settings = SolverSettings(steps_per_period=steps, max_periods=10)
+    settings = SolverSettings(steps_per_period=steps, fixed_periods=2)
     chunk, search_dir = 8, OUT / "bpa_search"
 n, k = len(lesions), 3
 labels = base.topology.labels
