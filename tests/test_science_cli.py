@@ -89,6 +89,8 @@ def test_argument_errors_are_clear(tmp_path):
         _main(infer_cmd, ["--targets", str(bad), "--params", "z_trm"])
     with pytest.raises(CommandError, match="unknown parameter 'stiff'"):
         _main(infer_cmd, ["--targets", str(good), "--params", "stiff"])
+    with pytest.raises(CommandError, match="no such file"):  # before any simulation
+        _main(select_cmd, ["--exhaustive-results", str(tmp_path / "missing.csv")])
 
 
 # ------------------------------------------------------------------ end to end (slow)

@@ -130,10 +130,14 @@ def objective_args(plan, settings, weights, *, perfusion=None, warm_start=True):
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
     from math import comb
+    from pathlib import Path
 
     from ..treatment.bpa import make_plan
     from ..treatment.select import exhaustive_search, select_lesions
 
+    if args.exhaustive_results and not Path(args.exhaustive_results).is_file():
+        # checked before the selection's simulations, not after them
+        raise CommandError(f"--exhaustive-results: no such file {args.exhaustive_results}")
     t0 = time.perf_counter()
     cm, _, settings, info = build_models(args, baseline=False)
     n = len(cm.case.lesions)
