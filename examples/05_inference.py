@@ -1,8 +1,8 @@
 # %% [markdown]
 # # Parameter inference with uncertainty
 #
-# Fit the terminal impedance Z_trm of the two outlet regions (distal to a lesion /
-# elsewhere) and one ring severity to synthetic measurements — mean, systolic and
+# Fit the terminal impedance Z_trm of the unobstructed outlet trees and one ring
+# severity to synthetic measurements — mean, systolic and
 # diastolic MPA pressure, the MPA waveform and the LPA/RPA flow split — made by the
 # model at known values with noise; report the Gauss–Newton/Laplace uncertainty.
 #
@@ -48,12 +48,15 @@ else:
     settings = SolverSettings(steps_per_period=steps, samples_per_period=256, fixed_periods=6)
 
 ps = case_parameters(cm, ("severity", "z_trm"), steps_per_period=steps)
-names = ["severity[0]", "z_trm[downstream]", "z_trm[other]"]
+# Z_trm of the trees below the lesions is left at its value: behind case d's
+# obstructions MPA data barely see it (a fit including it on the small network gave
+# 7.7e7 ± 4.0e10 against a true 5e9 and did not converge in 64 steps).
+names = ["severity[0]", "z_trm[other]"]
 idx = select_parameters(ps, names)
 # On the small network Z_trm ≲ 1e9 g cm⁻⁴ s⁻¹ (the case's nominal 1e8) barely reaches the
 # MPA (×2 moves mPAP by ~0.01 mmHg): it is fitted around 1e10 there, where it is identifiable.
-start = ps.theta0[idx] if not SMALL else np.array([ps.theta0[idx[0]], 1e10, 1e10])
-truth = start * np.array([0.9, 0.5, 2.0])
+start = ps.theta0[idx] if not SMALL else np.array([ps.theta0[idx[0]], 1e10])
+truth = start * np.array([0.9, 2.0])
 
 # %% [markdown]
 # ## Synthetic measurements
@@ -72,8 +75,8 @@ print({k: float(np.mean(v[0])) for k, v in measurements.items()})
 
 # %%
 residual, targets, _ = make_fit_problem(prob, idx, measurements)
-lower = np.array([0.0, 1e5, 1e5])
-upper = np.array([0.99, 1e12, 1e12])
+lower = np.array([0.0, 1e5])
+upper = np.array([0.99, 1e12])
 res = fit(residual, start, bounds=(lower, upper), scale_covariance=False, max_steps=64)
 print(res.summary(names))
 z = (res.theta - truth) / res.standard_errors
