@@ -224,17 +224,26 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ranking(objectives, selected: float, best_indices, best_objective: float,
+             n_simulations: int, simulation_equivalents: float) -> dict:
+    """Rank (1 + subsets strictly better; NaN never better), gap and simulations saved."""
+    tol = 1e-12 * max(1.0, abs(selected))
+    return {
+        "exhaustive_indices": [int(x) for x in best_indices],
+        "exhaustive_objective": float(best_objective),
+        "rank": int(np.sum(np.asarray(objectives) < selected - tol)) + 1,
+        "objective_gap": selected - float(best_objective),
+        "exhaustive_simulations": n_simulations,
+        "simulations_saved": n_simulations - simulation_equivalents,
+        "fraction_of_exhaustive": simulation_equivalents / n_simulations,
+    }  # fmt: skip
+
+
 def comparison(res, exh) -> dict:
     """Rank of a selection among all subsets, gap to the optimum and simulations saved."""
     vals = np.array([c.objective for c in exh.candidates])
-    rank = int(np.sum(vals < res.objective - 1e-12 * max(1.0, abs(res.objective)))) + 1
-    return {
-        "exhaustive_indices": list(exh.indices), "exhaustive_objective": exh.objective,
-        "rank": rank, "objective_gap": res.objective - exh.objective,
-        "exhaustive_simulations": exh.n_objective_evals,
-        "simulations_saved": exh.n_objective_evals - res.simulation_equivalents,
-        "fraction_of_exhaustive": res.simulation_equivalents / exh.n_objective_evals,
-    }  # fmt: skip
+    return _ranking(vals, res.objective, exh.indices, exh.objective, exh.n_objective_evals,
+                    res.simulation_equivalents)
 
 
 def comparison_with_results(
@@ -273,17 +282,11 @@ def comparison_with_results(
     j_sel = float(J[hit[0]])
     if not np.isfinite(j_sel):
         raise ValueError(f"{path}: the row of lesions {sorted(indices)} failed")
-    n_ok = int(np.sum(np.isfinite(J)))
     best = int(np.nanargmin(J))
-    rank = int(np.sum(J < j_sel - 1e-12 * max(1.0, abs(j_sel)))) + 1
-    return {
-        "exhaustive_source": str(path), "exhaustive_indices": [int(x) for x in les[best]],
-        "exhaustive_objective": float(J[best]), "selected_objective_in_results": j_sel,
-        "rank": rank, "objective_gap": j_sel - float(J[best]),
-        "exhaustive_simulations": n_ok,
-        "simulations_saved": n_ok - simulation_equivalents,
-        "fraction_of_exhaustive": simulation_equivalents / n_ok,
-    }  # fmt: skip
+    out = {"exhaustive_source": str(path), "selected_objective_in_results": j_sel}
+    out.update(_ranking(J, j_sel, les[best], J[best], int(np.sum(np.isfinite(J))),
+                        simulation_equivalents))
+    return out
 
 
 def _figure(path, res, exh) -> None:
