@@ -67,6 +67,7 @@ results.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -357,7 +358,11 @@ def solve_junctions(
         q_guess = jnp.stack([b0["q1"][:, 0], b0["qb"][:, 0]])
     x = jnp.concatenate([jnp.stack([p, ph]), q_guess])  # [4, J]
     lam = jnp.asarray(LINE_SEARCH)[:, None, None]
-    for _ in range(n_iter):
+
+    # A rolled loop: unrolled, the iterations (each with its line search) made up
+    # most of a lesion case's program, and its reverse-mode compilation then needed
+    # ~3 GB; the loop costs the forward step nothing measurable.
+    def iteration(_, x):
         _, _, r, jac, _ = lossy(*x)
         step = jnp.stack(_newton_direction(r, jac))
         # Line search on the flow residual (ml/s): the largest fraction that reduces
@@ -376,7 +381,9 @@ def solve_junctions(
             fracs[first],
             jnp.where(jnp.isfinite(jnp.min(nt, axis=0)), fracs[best], 0.0),
         )
-        x = x + frac[None] * jnp.where(jnp.isfinite(step), step, 0.0)
+        return x + frac[None] * jnp.where(jnp.isfinite(step), step, 0.0)
+
+    x = jax.lax.fori_loop(0, n_iter, iteration, x)
     q1, a1, r, _, _ = lossy(*x)
     return q1, a1, x[0], x[1], jnp.max(jnp.abs(r), axis=1), x[2:]
 

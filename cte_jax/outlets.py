@@ -65,8 +65,27 @@ class Outlet(eqx.Module):
         """Context for the block of steps n0 → n0 + block (default: none)."""
         return n0
 
-    def end_block(self, const: Any, ctx: Any, bstate: Any, sstate: Any) -> tuple[Any, Any]:
-        """Fold the block's step state into the block state (default: unchanged)."""
+    def accumulator(self) -> Any:
+        """Zero of the per-step sum that [`accumulate`][cte_jax.outlets.Outlet.accumulate]
+        feeds to `end_block` (default: none)."""
+        return ()
+
+    def accumulate(self, const: Any, p_new: Float[Array, " T"], step: Array) -> Any:
+        """Term of the step n → n+1 (new pressure p_new) summed over the block for
+        `end_block` (default: none).
+
+        A quantity that is only ever added to during a block and read at its end (a
+        running DFT) belongs here rather than in the step state: the solver sums it
+        outside the checkpointed sample loop, so reverse mode does not store it at
+        every sample boundary.
+        """
+        return ()
+
+    def end_block(
+        self, const: Any, ctx: Any, bstate: Any, sstate: Any, acc: Any
+    ) -> tuple[Any, Any]:
+        """Fold the block's step state and accumulated sum `acc` into the block state
+        (default: unchanged)."""
         return bstate, sstate
 
     @abc.abstractmethod
@@ -275,7 +294,7 @@ class TreeConvolution(Outlet):
         j = step + 1 - n0
         return jax.lax.dynamic_update_slice_in_dim(sstate, p_new[:, None], j - 1, axis=1)
 
-    def end_block(self, const, ctx, bstate, sstate):
+    def end_block(self, const, ctx, bstate, sstate, acc):
         _, n0 = ctx
         k = self.n_kernel
         i0 = jnp.mod(n0, k)
@@ -315,7 +334,11 @@ class TreePoles(Outlet):
     P̂_j = (1/K) Σ p^n e^{−iθ_j n} of the outlet pressure over the last completed
     period (accumulated recursively, θ_j = 2πj/K),
     q^{n+1} += 2 Re Σ_j ΔY_j P̂_j e^{iθ_j (n+1)}; in the periodic steady state the
-    response at those harmonics is then exactly Y_j (the exact convolution's).
+    response at those harmonics is then exactly Y_j (the exact convolution's). The DFT
+    and W_j = 2 ΔY_j P̂_j live in the block state: the per-step terms p^n e^{−iθ_j n}
+    are summed by [`accumulate`][cte_jax.outlets.Outlet.accumulate] and folded in at
+    the end of each block, W_j being renewed when a block ends a period (periods are
+    whole numbers of blocks), so the step state is only the 2P pole carries.
 
     With `warmup` (the reference, `Convention.convolution_warmup`) the history part
     (Σ Re s and the correction) is switched on only once the old time exceeds one
@@ -366,7 +389,7 @@ class TreePoles(Outlet):
         parts = tuple(f(x) for x in (a, c, g) for f in (jnp.real, jnp.imag))
         # (cos, sin) of θ_j·m for every phase m = level mod K, m = 0 … K−1: a table
         # lookup per step instead of integer phase arithmetic and 2J transcendentals.
-        return parts + self._phase_table()
+        return parts + self._phase_table() + (int(block),)
 
     def _phase_table(self) -> tuple[Array, Array]:
         """(cos, sin) of θ_j·m, shape [K, J], by exact integer arithmetic on j·m mod K."""
@@ -381,8 +404,9 @@ class TreePoles(Outlet):
         t, j = self.n_outlets, self.n_corrected
         s = jnp.zeros(jnp.shape(self.residues), dtype=float)
         acc = jnp.zeros((t, j), dtype=float)
-        # (Re s, Im s, Re acc, Im acc, Re W, Im W), W_j = 2 ΔY_j P̂_j of the last period.
-        return jnp.zeros(()), (s, s, acc, acc, acc, acc)
+        # Block state (Re acc, Im acc, Re W, Im W), W_j = 2 ΔY_j P̂_j of the last
+        # period; step state (Re s, Im s).
+        return (acc, acc, acc, acc), (s, s)
 
     def _phase(self, const: Any, level: Array) -> tuple[Array, Array]:
         """(cos, sin) of θ_j·level, j = 1 … J (rows of the table of `prepare`)."""
@@ -391,10 +415,13 @@ class TreePoles(Outlet):
         return (jax.lax.dynamic_index_in_dim(cos_t, m, keepdims=False),
                 jax.lax.dynamic_index_in_dim(sin_t, m, keepdims=False))  # fmt: skip
 
+    def begin_block(self, const, bstate, n0, dt):
+        return bstate[2], bstate[3], n0
+
     def affine(self, const, ctx, sstate, step, dt):
-        sr, _, _, _, wr, wi = sstate
-        hist = jnp.sum(sr, axis=1)
+        hist = jnp.sum(sstate[0], axis=1)
         if self.n_corrected:
+            wr, wi, _ = ctx
             cos, sin = self._phase(const, step + 1)
             hist = hist + jnp.sum(wr * cos[None, :] - wi * sin[None, :], axis=1)
         if self.warmup:
@@ -402,22 +429,35 @@ class TreePoles(Outlet):
         return self.direct, hist
 
     def update(self, const, ctx, sstate, p_new, q_new, step, dt):
-        ar, ai, cr, ci, gr, gi = const[:6]
-        sr, si, accr, acci, wr, wi = sstate
+        ar, ai, cr, ci = const[:4]
+        sr, si = sstate
         p = p_new[:, None]
-        sr, si = ar * sr - ai * si + cr * p, ar * si + ai * sr + ci * p
-        if self.n_corrected:
-            level = step + 1
-            cos, sin = self._phase(const, level)
-            accr = accr + p * cos[None, :]
-            acci = acci - p * sin[None, :]
-            done = jnp.mod(level, self.n_steps) == 0
-            inv_k = 1.0 / self.n_steps
-            wr = jnp.where(done, (gr * accr - gi * acci) * inv_k, wr)
-            wi = jnp.where(done, (gr * acci + gi * accr) * inv_k, wi)
-            accr = jnp.where(done, 0.0, accr)
-            acci = jnp.where(done, 0.0, acci)
-        return (sr, si, accr, acci, wr, wi)
+        return ar * sr - ai * si + cr * p, ar * si + ai * sr + ci * p
+
+    def accumulator(self):
+        z = jnp.zeros((self.n_outlets, self.n_corrected))
+        return (z, z)
+
+    def accumulate(self, const, p_new, step):
+        if not self.n_corrected:
+            return self.accumulator()
+        cos, sin = self._phase(const, step + 1)
+        p = p_new[:, None]
+        return p * cos[None, :], -p * sin[None, :]
+
+    def end_block(self, const, ctx, bstate, sstate, acc):
+        if not self.n_corrected:
+            return bstate, sstate
+        gr, gi, block = const[4], const[5], const[8]
+        accr, acci, wr, wi = bstate
+        accr, acci = accr + acc[0], acci + acc[1]
+        done = jnp.mod(ctx[2] + block, self.n_steps) == 0
+        inv_k = 1.0 / self.n_steps
+        wr = jnp.where(done, (gr * accr - gi * acci) * inv_k, wr)
+        wi = jnp.where(done, (gr * acci + gi * accr) * inv_k, wi)
+        accr = jnp.where(done, 0.0, accr)
+        acci = jnp.where(done, 0.0, acci)
+        return (accr, acci, wr, wi), sstate
 
     def check(self, *, steps_per_period, period, labels):
         if abs(self.period - period) > 1e-9 * period:

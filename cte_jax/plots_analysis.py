@@ -1,4 +1,4 @@
-"""Matplotlib figures of the analysis results, after the paper's Figs. 3, 4, 6 and 8.
+"""Matplotlib figures of the analysis results, after the paper's Figs. 3, 4, 6, 7 and 8.
 
 Functions of arrays (numpy or JAX), returning a `matplotlib.figure.Figure` built
 without pyplot (no global state, any backend; save with `fig.savefig`). Inputs are
@@ -15,6 +15,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .analysis.perfusion import PathwayProfile
+from .analysis.tree_flow import TreePathways
 from .analysis.wia import WaveIntensity, classify_waves
 from .units import MMHG
 
@@ -218,4 +219,55 @@ def plot_pathway(
     for ax in (ax_p, ax_q):
         ax.set_xlabel("distance from MPA inlet (cm)")
     ax_q.legend(fontsize="small")
+    return fig
+
+
+def plot_tree_pathways(
+    pathways: Mapping[str, TreePathways],
+    trees: Mapping[str, int],
+    *,
+    p_offset: float = 0.0,
+    figsize: tuple[float, float] | None = None,
+) -> Figure:
+    """Mean pressure and flow along the α and β pathways of structured trees against
+    segment radius (Fig. 7c–d).
+
+    Arguments:
+        pathways: Scenario → [`TreePathways`][cte_jax.analysis.tree_flow.TreePathways]
+            of all outlets (batch axis first).
+        trees: Panel label (e.g. "T1") → outlet index into the batch axis.
+        p_offset: Added to every pressure (dyn/cm²), e.g. the model's p0 to show
+            absolute pressures.
+        figsize: Figure size (inches).
+
+    Returns:
+        The figure: one column per tree, rows mean p (mmHg) and mean q (ml/s) on a
+        logarithmic radius axis decreasing to the right; α solid, β dashed, one colour
+        per scenario.
+    """
+    n = len(trees)
+    fig = Figure(figsize=figsize or (2.6 * n + 0.6, 4.6), layout="constrained")
+    axes = np.asarray(fig.subplots(2, n, squeeze=False))
+    colours = [f"C{i}" for i in range(len(pathways))]
+    for col, (label, k) in enumerate(trees.items()):
+        ax_p, ax_q = axes[0, col], axes[1, col]
+        for colour, (name, tp) in zip(colours, pathways.items(), strict=True):
+            for path, style in (("alpha", "-"), ("beta", "--")):
+                ok = np.asarray(getattr(tp, f"exists_{path}")[k])
+                r = np.asarray(getattr(tp, f"radius_{path}")[k])[ok] * 1e4  # µm
+                p = (np.asarray(getattr(tp, f"pressure_{path}")[k])[ok] + p_offset) / MMHG
+                q = np.asarray(getattr(tp, f"flow_{path}")[k])[ok]
+                lab = f"{name} ({'α' if path == 'alpha' else 'β'})"
+                ax_p.plot(r, p, style, color=colour, lw=1.2, label=lab)
+                ax_q.plot(r, q, style, color=colour, lw=1.2, label=lab)
+        ax_p.set_title(label)
+        for ax in (ax_p, ax_q):
+            ax.set_xscale("log")
+            ax.invert_xaxis()
+        ax_q.set_yscale("log")
+        ax_q.set_xlabel("radius (µm)")
+        if col == 0:
+            ax_p.set_ylabel("mean p (mmHg)")
+            ax_q.set_ylabel("mean q (ml/s)")
+    axes[0, -1].legend(fontsize="x-small")
     return fig

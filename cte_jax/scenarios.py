@@ -37,6 +37,7 @@ from jaxtyping import Array, Float
 
 from .io._errors import ReaderError, parse_float, parse_int, read_text
 from .network import Network, NetworkError
+from .tree import StructuredTree
 from .wall import stiffness
 
 CITATION = (
@@ -187,6 +188,15 @@ class TreeParameters:
     alpha: float
     beta: float
     r_min: float
+
+    def structured_tree(self) -> StructuredTree:
+        """The outlets' trees as one batched
+        [`StructuredTree`][cte_jax.tree.StructuredTree] (one tree per outlet)."""
+        return StructuredTree(
+            jnp.asarray(self.r_root), jnp.asarray(self.k1), jnp.asarray(self.k2),
+            jnp.asarray(self.k3), jnp.asarray(self.z_trm),
+            alpha=self.alpha, beta=self.beta, r_min=self.r_min,
+        )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)

@@ -87,7 +87,8 @@ class SolverSettings:
             block's sample boundaries and one sample's steps (least memory; the
             backward sweep recomputes each period twice). `"samples"`: only samples
             are checkpointed, the tape holds every sample boundary of the run
-            (memory ∝ periods × samples_per_period × state; one recomputation
+            (memory ∝ periods × samples_per_period × step state — the outlet's
+            block state and block sums are not part of it; one recomputation
             fewer). `False`: nothing (every step's residuals are stored).
         progress: Optional host callback `f(period, sse_mmhg2)` called after each
             period (via `jax.debug.callback`; for progress bars, not under vmap).
@@ -471,12 +472,15 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     fv_v, fb_v = model.friction_viscous, model.friction_boundary
     # Per node and per half point parameters (untapered vessels).
     a0n, ehrn, thn, fvn, fbn = (x[nv] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
-    hv = jnp.asarray(lay.half_vessel)
-    a0h, ehrh, thh, fvh, fbh = (x[hv] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
-    half_left = jnp.asarray(lay.half_left)
-    interior = jnp.asarray(lay.interior)
-    ihr = jnp.asarray(lay.interior_hr)
-    thi = thn[interior]
+    # Half points on every pair (i, i+1) of consecutive nodes, including the pairs that
+    # straddle two vessels (masked to a rest state): the half and full steps are then
+    # contiguous slices, whose reverse-mode transposes are pads instead of the
+    # scatter-adds of index gathers. Pair parameters are those of the left node's vessel.
+    pv = jnp.asarray(lay.node_vessel[:-1])
+    pair_ok = jnp.asarray(lay.node_vessel[:-1] == lay.node_vessel[1:])
+    a0h, ehrh, thh, fvh, fbh = (x[pv] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
+    thi = thn[1:-1]
+    pair_of_half = np.asarray(lay.half_left)
 
     # Loop-invariant coefficients of the flux on all nodes / half points, computed once
     # per run: B(A) = kb·A^{3/2} − kb0 with kb = (4/9)(Eh/r0)/(ρ√A0), kb0 = (4/9)(Eh/r0)A0/ρ
@@ -491,11 +495,19 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     kcn = (2.0 / 3.0) * ehrn / (rho * jnp.sqrt(a0n))
     root = lay.root
     f_in = int(lay.first[root])
-    h_in = f_in - root
+    h_in = f_in  # the pair (f_in, f_in + 1)
     term = jnp.asarray(lay.terminals)
     t_last = jnp.asarray(lay.last[lay.terminals])
     t_prev = t_last - 1
     a0t, ehrt, tht, fvt, fbt = (x[term] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
+    # The full step computes every node from its neighbours' pairs; each vessel end
+    # must then be set by a boundary condition (inlet, junction or outlet).
+    ends = set(lay.first.tolist()) | set(lay.last.tolist())
+    covered = {f_in} | set(lay.last[lay.terminals].tolist())
+    for g in lay.groups:
+        covered |= set(np.asarray(g.nodes).ravel().tolist())
+    if not ends <= covered:
+        raise AssertionError(f"vessel end nodes without a boundary condition: {sorted(ends - covered)[:5]}")
     samples = model.inflow.samples
     k_in = samples.shape[0]
     q_scale = jnp.maximum(jnp.max(jnp.abs(samples)), 1e-30)
@@ -512,7 +524,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         groups.append(
             dict(
                 nodes=jnp.asarray(g.nodes),
-                halves=jnp.asarray(g.halves),
+                halves=jnp.asarray(pair_of_half[np.asarray(g.halves)]),
                 sign=jnp.asarray(g.sign),
                 a0=a0_v[vs],
                 ehr=ehr_v[vs],
@@ -547,21 +559,25 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         u = q / a
         return q * u + (kb * a * sa - kb0), -(fv + fb * sa) * u
 
-    def step(st: _State, ctx: Any) -> _State:
+    def step(st: _State, ctx: Any) -> tuple[_State, Any]:
+        """One time step; also the outlet's accumulated term of the step."""
         n = st.step
         qo, ao = st.q, st.a
         r2, s2 = flux(qo, ao, kbn, kb0n, fvn, fbn)
-        # Half step at i+½ (pairs within vessels only).
-        il, ir = half_left, half_left + 1
-        ah = 0.5 * (ao[il] + ao[ir]) - 0.5 * thh * (qo[ir] - qo[il])
-        qh = 0.5 * (qo[il] + qo[ir]) - 0.5 * thh * (r2[ir] - r2[il]) + 0.25 * dt * (s2[il] + s2[ir])
+        # Half step at i+½ on all consecutive pairs; straddling pairs held at rest so
+        # that their (unused) fluxes stay finite, also for reverse mode.
+        ah = 0.5 * (ao[:-1] + ao[1:]) - 0.5 * thh * (qo[1:] - qo[:-1])
+        qh = (0.5 * (qo[:-1] + qo[1:]) - 0.5 * thh * (r2[1:] - r2[:-1])
+              + 0.25 * dt * (s2[:-1] + s2[1:]))  # fmt: skip
+        ah = jnp.where(pair_ok, ah, a0h)
+        qh = jnp.where(pair_ok, qh, 0.0)
         r2h, s2h = flux(qh, ah, kbh, kb0h, fvh, fbh)
-        # Full step at interior points.
-        hr, hl = ihr, ihr - 1
-        a_int = ao[interior] - thi * (qh[hr] - qh[hl])
-        q_int = qo[interior] - thi * (r2h[hr] - r2h[hl]) + 0.5 * dt * (s2h[hr] + s2h[hl])
-        an = ao.at[interior].set(a_int)
-        qn = qo.at[interior].set(q_int)
+        # Full step at every node from its two neighbouring half points; the vessel end
+        # points are overwritten below by the inlet, junction and outlet conditions.
+        a_int = ao[1:-1] - thi * (qh[1:] - qh[:-1])
+        q_int = qo[1:-1] - thi * (r2h[1:] - r2h[:-1]) + 0.5 * dt * (s2h[1:] + s2h[:-1])
+        an = jnp.concatenate([ao[:1], a_int, ao[-1:]])
+        qn = jnp.concatenate([qo[:1], q_int, qo[-1:]])
         # Inlet: prescribed flow, ghost half flux averaging to the boundary flows.
         q_in_new = inflow_at(n + 1)
         q_in_old = inflow_at(n)
@@ -633,6 +649,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         an = an.at[t_last].set(x)
         qn = qn.at[t_last].set(q_out)
         out_new = outlet.update(oconst, ctx, st.outlet, p_out, q_out, n, dt)
+        dacc = outlet.accumulate(oconst, p_out, n)
         # Run-time checks, first failure wins; a failed state stays frozen.
         # One reduction for all three node checks: the Courant number where the node
         # is finite with A > 0, else a marker (1e300: A ≤ 0, inf: non-finite).
@@ -682,9 +699,10 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
             (new.q, new.a, new.outlet, new.jp, new.jph, new.jq),
             (st.q, st.a, st.outlet, st.jp, st.jph, st.jq),
         )
+        dacc = jax.tree_util.tree_map(lambda d: jnp.where(now_ok, d, 0.0), dacc)
         return eqx.tree_at(
             lambda s: (s.q, s.a, s.outlet, s.jp, s.jph, s.jq), new, frozen
-        )
+        ), dacc
 
     def init() -> _State:
         a = a0n
@@ -718,31 +736,51 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     def begin(st: _State):
         return outlet.begin_block(oconst, st.outlet_block, st.step, dt)
 
-    def end(st: _State, ctx) -> _State:
-        bstate, sstate = outlet.end_block(oconst, ctx, st.outlet_block, st.outlet)
+    def end(st: _State, ctx, acc) -> _State:
+        bstate, sstate = outlet.end_block(oconst, ctx, st.outlet_block, st.outlet, acc)
         return eqx.tree_at(lambda s: (s.outlet_block, s.outlet), st, (bstate, sstate))
 
-    return step, init, record, dt, begin, end
+    return step, init, record, dt, begin, end, outlet.accumulator
+
+
+def _tree_add(x: Any, y: Any) -> Any:
+    return jax.tree_util.tree_map(jnp.add, x, y)
 
 
 def _period_runner(model: Model, settings: SolverSettings, lay: _Layout):
-    step, init, record, dt, begin, end = _make_step(model, settings, lay)
+    step, init, record, dt, begin, end, acc_zero = _make_step(model, settings, lay)
     n_sub = settings.steps_per_sample
     n_blocks = settings.samples_per_period // settings.block_samples
 
     def sample_fn(st, ctx):
-        st = jax.lax.scan(lambda s, _: (step(s, ctx), None), st, None, length=n_sub)[0]
-        return st, record(st)
+        # The outlet's block sum starts from zero in every sample and is added up
+        # outside the checkpoint: only `st` (without the block state) is stored per
+        # sample for reverse mode.
+        def body(carry, _):
+            s, acc = carry
+            s, d = step(s, ctx)
+            return (s, _tree_add(acc, d)), None
+
+        st, acc = jax.lax.scan(body, (st, acc_zero()), None, length=n_sub)[0]
+        return st, record(st), acc
 
     if settings.checkpoint is not False:
         sample_fn = jax.checkpoint(sample_fn)
 
     def block_fn(st, _):
         ctx = begin(st)
-        st, rec = jax.lax.scan(
-            lambda s, _: sample_fn(s, ctx), st, None, length=settings.block_samples
+        bstate = st.outlet_block
+
+        def body(carry, _):
+            s, acc = carry
+            s, rec, part = sample_fn(s, ctx)
+            return (s, _tree_add(acc, part)), rec
+
+        st_s = dataclasses.replace(st, outlet_block=None)
+        (st_s, acc), rec = jax.lax.scan(
+            body, (st_s, acc_zero()), None, length=settings.block_samples
         )
-        return end(st, ctx), rec
+        return end(dataclasses.replace(st_s, outlet_block=bstate), ctx, acc), rec
 
     if settings.checkpoint is True:
         block_fn = jax.checkpoint(block_fn)

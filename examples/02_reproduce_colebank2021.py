@@ -63,6 +63,7 @@ from cte_jax.analysis.perfusion import (
     terminal_end_points,
 )
 from cte_jax.analysis.shear import wall_shear_stress
+from cte_jax.analysis.tree_flow import tree_pathways
 from cte_jax.analysis.wia import solution_wia
 from cte_jax.case_model import lesion_sweep, scenario
 from cte_jax.commands.sweep import DEFAULT_K_PERM, DEFAULT_SEVERITIES
@@ -71,6 +72,7 @@ from cte_jax.plots_analysis import (
     plot_pathway,
     plot_perfusion_maps,
     plot_pressure_flow_wss,
+    plot_tree_pathways,
     plot_wia,
 )
 from cte_jax.solver import SolverSettings, Status, simulate
@@ -312,6 +314,49 @@ for label, tm in (("obstructed", obstructed), ("unobstructed", free)):
     fig.savefig(OUT / f"colebank2021_fig6_pathway_{label}.png", dpi=90)
     print(label, "terminal", topo.labels[tm], "end pressure (mmHg):",
           {n: round(float(p.p[-1]) / cte_jax.units.MMHG, 2) for n, p in prof.items()})
+
+# %% [markdown]
+# ## Fig. 7: the α and β pathways inside the structured trees
+# Mean pressure and flow along the longest (α) and shortest (β) paths of six outlet
+# trees, from the trees' DC impedances and the terminals' mean flows
+# (`cte_jax.analysis.tree_flow.tree_pathways`): T1–T3 the three largest terminals
+# downstream of a lesion, T4–T6 the three largest with no lesion upstream. The
+# paper shows normotensive, case a and case d; case d's narrowed terminals have
+# smaller trees (r_min is fixed).
+
+# %%
+case_a_net = cm_a.case.network
+term = np.asarray(case_a_net.terminals)
+radius_t = np.asarray(case_a_net.radius)[term]
+down = set(cm_a.case.downstream)
+order = np.argsort(-radius_t)
+obstructed_t = [int(k) for k in order if int(term[k]) in down][:3]
+free_t = [int(k) for k in order if int(term[k]) not in down][:3]
+panels = {f"T{i + 1}": k for i, k in enumerate(obstructed_t + free_t)}
+fig7 = {}
+for name in ("normotensive", "a", "d"):
+    if name not in runs:
+        continue
+    cm, sol = runs[name]
+    t_case = np.asarray(cm.case.network.terminals)
+    q_t = sol.q_mean[2, t_case]
+    tp = tree_pathways(cm.case.trees.structured_tree(), q_t, convention=cm.model.convention)
+    fig7[name] = tp
+    # In the periodic steady state the tree's root pressure q̄·Z_0 is the terminal's
+    # mean outlet pressure (the outlet law q = Y p acts on the pressure itself).
+    p_sim = np.asarray(sol.p_mean[2, t_case])
+    dev = np.max(np.abs(np.asarray(tp.pressure_alpha[:, 0]) - p_sim) / np.abs(p_sim))
+    print(f"{name:>12}: α/β path lengths of T1..T6 "
+          f"{[int(tp.exists_alpha[k].sum()) for k in panels.values()]} / "
+          f"{[int(tp.exists_beta[k].sum()) for k in panels.values()]} segments; "
+          f"root q̄·Z_0 vs simulated mean outlet pressure: max rel. diff {dev:.1e}")
+    if not SMALL:
+        assert dev < 1e-3, (name, dev)  # steady state only (the small run has 2 periods)
+fig = plot_tree_pathways(fig7, panels)
+fig.suptitle("Fig. 7: mean p and q along the α (solid) and β (dashed) tree pathways; "
+             "T1–T3 obstructed, T4–T6 unobstructed", fontsize="small")
+fig.savefig(OUT / "colebank2021_fig7_tree_pathways.png", dpi=90)
+plt.close(fig)
 
 # %% [markdown]
 # ## Fig. 8: wave intensity in the MPA, LPA and RPA (Table 4 from these waves)

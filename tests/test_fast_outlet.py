@@ -122,24 +122,37 @@ def test_outlet_recursion_matches_frequency_response():
     fit = fit_admittance(y, k, n_corrected=n_corr)
     out = TreePoles.from_fit(fit, period=PERIOD, n_steps=k)
     dt = PERIOD / k
-    const = out.prepare(k, k, dt)
     n_periods = 8
     lev = jnp.arange(1, n_periods * k + 1)
 
-    def drive(j):
+    def drive(j, block):
+        """The solver's protocol with blocks of `block` steps."""
+        const = out.prepare(k, block, dt)
         p_all = 1.0 + jnp.cos(2 * jnp.pi * j * lev / k)
 
-        def body(st, x):
+        def step(carry, x):
+            ctx, bst, st, acc = carry
             n, p = x
-            a, b = out.affine(const, None, st, n, dt)
+            a, b = out.affine(const, ctx, st, n, dt)
             q = a * p + b
-            return out.update(const, None, st, p, q, n, dt), q
+            st = out.update(const, ctx, st, p, q, n, dt)
+            acc = jax.tree_util.tree_map(jnp.add, acc, out.accumulate(const, p, n))
+            return (ctx, bst, st, acc), q
 
-        _, q = jax.lax.scan(body, out.init_state(0.0, k, k)[1], (lev - 1, p_all[:, None]))
-        return np.asarray(q[-k:, 0]), np.asarray(lev[-k:])
+        def block_body(carry, x):
+            bst, st = carry
+            n, _ = x
+            ctx = out.begin_block(const, bst, n[0], dt)
+            (_, bst, st, acc), q = jax.lax.scan(step, (ctx, bst, st, out.accumulator()), x)
+            return out.end_block(const, ctx, bst, st, acc), q
 
-    for j in (3, 20):
-        q, n = drive(j)
+        xs = jax.tree_util.tree_map(lambda v: v.reshape((-1, block) + v.shape[1:]),
+                                    (lev - 1, p_all[:, None]))
+        _, q = jax.lax.scan(block_body, out.init_state(0.0, k, block), xs)
+        return np.asarray(q.reshape(-1, 1)[-k:, 0]), np.asarray(lev[-k:])
+
+    for j, block in ((3, 1), (3, 64), (20, 16)):
+        q, n = drive(j, block)
         h = y[0, j] if j <= n_corr else complex(
             frequency_response(fit.direct[0], fit.residues[0], fit.poles[0],
                                jnp.array([2 * np.pi * j / k]))[0]
@@ -148,11 +161,15 @@ def test_outlet_recursion_matches_frequency_response():
         np.testing.assert_allclose(q, expect, rtol=0, atol=1e-9 * np.real(y[0, 0]))
     # Warm-up: purely resistive (q = d p) during the first period.
     warm = TreePoles.from_fit(fit, period=PERIOD, n_steps=k, warmup=True)
-    st = warm.init_state(0.0, k, k)[1]
+    const = warm.prepare(k, 1, dt)
+    bst, st = warm.init_state(0.0, k, 1)
     for n in range(3):
-        a, b = warm.affine(const, None, st, jnp.asarray(n), dt)
+        ctx = warm.begin_block(const, bst, jnp.asarray(n), dt)
+        a, b = warm.affine(const, ctx, st, jnp.asarray(n), dt)
         assert float(b[0]) == 0.0
-        st = warm.update(const, None, st, jnp.ones(1), a, jnp.asarray(n), dt)
+        st = warm.update(const, ctx, st, jnp.ones(1), a, jnp.asarray(n), dt)
+        bst, st = warm.end_block(const, ctx, bst, st,
+                                 warm.accumulate(const, jnp.ones(1), jnp.asarray(n)))
 
 
 def test_tree_outlet_groups_identical_trees():

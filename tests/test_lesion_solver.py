@@ -224,12 +224,12 @@ def test_loss_in_pressure_continuity_and_mass_conservation_every_step(convention
     previous step."""
     model = lesion_model(convention=convention)
     lay = _layout(model.network.topology, *_lesion_sites(model))
-    step, init, _, dt, begin, _ = _make_step(model, SET, lay)
+    step, init, _, dt, begin, _, _ = _make_step(model, SET, lay)
     st0 = init()
     ctx = begin(st0)
 
     def body(st, _):
-        new = step(st, ctx)
+        new, _ = step(st, ctx)
         return new, (new.q, new.a, st.q, new.status)
 
     _, (qs, areas, q_prev, status) = jax.jit(

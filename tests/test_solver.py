@@ -11,7 +11,7 @@ import pytest
 
 import cte_jax  # noqa: F401
 from cte_jax.inflow import Inflow
-from cte_jax.model import Model
+from cte_jax.model import Model, tree_outlet
 from cte_jax.network import Network
 from cte_jax.outlets import Resistance, TreeConvolution, Windkessel
 from cte_jax.solver import SolverSettings, Status, _layout, _make_step, simulate
@@ -115,12 +115,12 @@ def test_junction_mass_conservation_every_step():
     model = small_model()
     s = SolverSettings(steps_per_period=2048, samples_per_period=128, block_samples=16)
     lay = _layout(model.network.topology)
-    step, init, _, _, begin, _ = _make_step(model, s, lay)
+    step, init, _, _, begin, _, _ = _make_step(model, s, lay)
     st0 = init()
     ctx = begin(st0)
 
     def body(st, _):
-        st = step(st, ctx)
+        st, _ = step(st, ctx)
         return st, (st.q, st.status)
 
     _, (qs, status) = jax.lax.scan(body, st0, None, length=3000)
@@ -141,7 +141,7 @@ def test_total_volume_balance():
     model = small_model()
     s = SolverSettings(steps_per_period=2048, samples_per_period=128, block_samples=16)
     lay = _layout(model.network.topology)
-    step, init, _, dt, begin, _ = _make_step(model, s, lay)
+    step, init, _, dt, begin, _, _ = _make_step(model, s, lay)
     st0 = init()
     ctx = begin(st0)
     h = np.asarray(model.grid_spacing())[lay.node_vessel]
@@ -154,7 +154,7 @@ def test_total_volume_balance():
         return jnp.sum(a * w)
 
     def body(st, _):
-        new = step(st, ctx)
+        new, _ = step(st, ctx)
         qin = 0.5 * (st.q[lay.first[lay.root]] + new.q[lay.first[lay.root]])
         qout = 0.5 * jnp.sum(st.q[lay.last[lay.terminals]] + new.q[lay.last[lay.terminals]])
         return new, (volume(new.a) - volume(st.a), dt * (qin - qout))
@@ -254,18 +254,27 @@ def test_grad_matches_central_differences():
         assert abs(float(g[i]) - float(fd)) <= 1e-4 * abs(float(fd)), (i, g[i], fd)
 
 
-def test_checkpoint_modes_give_the_same_gradient():
-    """Two-level and sample-only rematerialisation differ in memory and time only."""
+@pytest.mark.parametrize("outlet", ["windkessel", "fast_tree"])
+def test_checkpoint_modes_give_the_same_gradient(outlet):
+    """Two-level, sample-only and no rematerialisation differ in memory and time only
+    (the fast tree outlet: its harmonic DFT is summed outside the checkpointed samples
+    and renewed at the period boundary, inside the 2-period run)."""
     base = small_model()
-    s = SolverSettings(steps_per_period=2048, samples_per_period=64, block_samples=16,
-                       fixed_periods=1)
+    steps = 2048
+    if outlet == "fast_tree":
+        out = tree_outlet(base.network, inflow=base.inflow, steps_per_period=steps,
+                          z_trm=3e5, convention="consistent")
+        assert out.n_corrected > 0
+        base = eqx.tree_at(lambda m: m.outlet, base, out)
+    s = SolverSettings(steps_per_period=steps, samples_per_period=64, block_samples=16,
+                       fixed_periods=2)
 
     def mpa(ehr, settings):
         m = eqx.tree_at(lambda m: m.ehr, base, ehr)
         return jnp.mean(simulate(m, settings=settings).p[:, 1, 0]) / MMHG
 
     grads = [np.asarray(jax.jit(jax.grad(lambda e, c=c: mpa(e, s.replace(checkpoint=c))))(base.ehr))
-             for c in (True, "samples")]
+             for c in (True, "samples", False)]
     assert np.all(np.isfinite(grads[0])) and np.max(np.abs(grads[0])) > 0
     for g in grads[1:]:
         np.testing.assert_allclose(g, grads[0], rtol=1e-10, atol=1e-12 * np.max(np.abs(grads[0])))

@@ -12,12 +12,14 @@ in numpy/scipy.
 - [`cte_jax.analysis.shear`][cte_jax.analysis.shear]: wall shear stress (eq. 6, Fig. 4).
 - [`cte_jax.analysis.perfusion`][cte_jax.analysis.perfusion]: perfusion maps, flow
   PDFs, KL divergence (eq. 28, Figs. 3, 9) and pathway profiles (Fig. 6).
+- [`cte_jax.analysis.tree_flow`][cte_jax.analysis.tree_flow]: mean pressure
+  and flow along the α and β pathways inside the structured trees (Fig. 7).
 - [`cte_jax.analysis.summary`][cte_jax.analysis.summary]: the scalar metrics of one
   run (R, mean WSS, terminal flow fractions, KL against a baseline) that
   `cte-jax simulate` reports.
 """
 
-from . import perfusion, shear, summary, wia
+from . import perfusion, shear, summary, tree_flow, wia
 from .perfusion import (
     PathwayProfile,
     TissueAssignment,
@@ -36,6 +38,7 @@ from .perfusion import (
 )
 from .shear import boundary_layer_thickness, mean_wall_shear_stress, wall_shear_stress
 from .summary import Baseline, RunAnalysis, key_vessels, load_baseline, run_analysis, run_metrics
+from .tree_flow import TreePathways, dc_impedance_table, tree_pathways
 from .wia import (
     LOCATIONS,
     WaveClasses,
@@ -55,11 +58,13 @@ __all__ = [
     "PathwayProfile",
     "RunAnalysis",
     "TissueAssignment",
+    "TreePathways",
     "WaveClasses",
     "WaveIntensity",
     "assign_tissue",
     "boundary_layer_thickness",
     "classify_waves",
+    "dc_impedance_table",
     "flow_fractions",
     "gaussian_kde",
     "key_vessels",
@@ -83,6 +88,8 @@ __all__ = [
     "summary",
     "terminal_end_points",
     "tissue_points_from_mesh",
+    "tree_flow",
+    "tree_pathways",
     "wall_shear_stress",
     "wave_intensity",
     "wave_intensity_analysis",
