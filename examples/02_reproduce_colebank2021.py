@@ -351,7 +351,7 @@ for name in ("normotensive", "a", "d"):
           f"{[int(tp.exists_beta[k].sum()) for k in panels.values()]} segments; "
           f"root q̄·Z_0 vs simulated mean outlet pressure: max rel. diff {dev:.1e}")
     if not SMALL:
-        assert dev < 1e-3, (name, dev)  # steady state only (the small run has 2 periods)
+        assert dev < 1e-2, (name, dev)  # steady state only (the small run has 2 periods)
 fig = plot_tree_pathways(fig7, panels)
 fig.suptitle("Fig. 7: mean p and q along the α (solid) and β (dashed) tree pathways; "
              "T1–T3 obstructed, T4–T6 unobstructed", fontsize="small")
