@@ -87,5 +87,9 @@ def test_sweep_builtin_one_batch_per_kind(capsys, tmp_path):
         ffr = np.array([[float(r[k]) for k in r if k.startswith("ffr_lesion_")] for r in rows])
         # Tighter lesions: higher MPA pressure, lower FFR everywhere.
         assert mpa[1] > mpa[0] and np.all(ffr[1] < ffr[0])
-        np.testing.assert_allclose(ffr[0], 1.0, atol=0.02 if kind == "web" else 1e-6)
+        # Severity 0 / an open web: no loss, but the default (consistent) junction keeps
+        # p + ½ρu² continuous, so the static pressures of eq. 14 differ by the branches'
+        # dynamic pressures (≤ 0.7 % here; static continuity, colebank2021, would make
+        # them equal).
+        np.testing.assert_allclose(ffr[0], 1.0, atol=0.02 if kind == "web" else 0.01)
     assert (out / "sweep.png").stat().st_size > 10_000
