@@ -513,8 +513,11 @@ def _single_tree_impedance(
     omega: Float[Array, " F"],
     convention: Convention,
     depth: TreeDepth,
-) -> Complex[Array, " F"]:
-    """Root impedance of one tree (scalar leaves) at the frequencies `omega`."""
+    table: bool = False,
+) -> Complex[Array, " F"] | tuple[Complex[Array, "G B F"], Float[Array, "G B"]]:
+    """Root impedance of one tree (scalar leaves) at the frequencies `omega`; with
+    `table` the impedance of every node, [G+1, B+1, F] (row g, column b: node
+    (g − b, b)), and the nodes' radii instead (keep F small: the table is not reduced)."""
     scale_np, valid_np = _scale_table(depth, tree.alpha, tree.beta)
     scale = jnp.asarray(scale_np)
     omega = jnp.asarray(omega, dtype=float)
@@ -552,10 +555,10 @@ def _single_tree_impedance(
             z_load,
             tree.rho,
         )
-        return jnp.concatenate([z, z_leaf[None, :]], axis=0), None
+        return jnp.concatenate([z, z_leaf[None, :]], axis=0), (z if table else None)
 
     z_init = jnp.broadcast_to(z_leaf, (depth.beta + 2, omega.shape[0]))
-    z_top, _ = jax.lax.scan(jax.checkpoint(generation), z_init, scale[::-1])
+    z_top, z_rows = jax.lax.scan(jax.checkpoint(generation), z_init, scale[::-1])
     z_root = z_top[0]
 
     # A node on the table's outer boundary (deepest generation, or b = B) that is not a
@@ -565,6 +568,8 @@ def _single_tree_impedance(
     boundary[:, -1] = True
     boundary &= valid_np
     truncated = jnp.any(jnp.asarray(boundary) & (scale * tree.r_root > tree.r_min))
+    if table:
+        return jnp.where(truncated, jnp.nan, z_rows[::-1]), scale * tree.r_root
     return jnp.where(truncated, jnp.nan, z_root)
 
 

@@ -32,14 +32,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ..conventions import CONSISTENT, Convention
-from ..tree import (
-    StructuredTree,
-    TreeDepth,
-    _resolve_depth,
-    _scale_table,
-    blood_viscosity,
-    segment_length,
-)
+from ..tree import StructuredTree, TreeDepth, _resolve_depth, _single_tree_impedance
 
 __all__ = ["TreePathways", "dc_impedance_table", "tree_pathways"]
 
@@ -74,25 +67,10 @@ class TreePathways(eqx.Module):
 def _single_dc_table(
     tree: StructuredTree, convention: Convention, depth: TreeDepth
 ) -> tuple[Array, Array]:
-    """DC impedance Z[g, b] of node (g − b, b) and its radius, shape [G+1, B+1]."""
-    scale_np, _ = _scale_table(depth, tree.alpha, tree.beta)
-    scale = jnp.asarray(scale_np)
-    z_trm = jnp.asarray(tree.z_trm, dtype=float)
-    r_floor = tree.beta * tree.r_min  # as in the impedance table: absent nodes stay finite
-
-    def generation(z_next, scale_g):
-        r = scale_g * tree.r_root
-        r_seg = jnp.maximum(r, r_floor)
-        length = segment_length(r_seg, convention)
-        mu = blood_viscosity(r_seg, tree.mu, tree.hematocrit, convention)
-        z_a, z_b = z_next[:-1], z_next[1:]
-        z_load = jnp.where(r <= tree.r_min, z_trm, z_a * z_b / (z_a + z_b))
-        z = 8.0 * mu * length / (jnp.pi * r_seg**4) + z_load  # eq. 16
-        return jnp.concatenate([z, z_trm[None]]), z
-
-    z_init = jnp.full((depth.beta + 2,), z_trm)
-    _, z_rows = jax.lax.scan(generation, z_init, scale[::-1])
-    return z_rows[::-1], scale * tree.r_root
+    """DC impedance Z[g, b] of node (g − b, b) and its radius, shape [G+1, B+1]: the
+    impedance table of the outlets at ω = 0 (Poiseuille, eq. 16; Z_trm at the leaves)."""
+    z, r = _single_tree_impedance(tree, jnp.zeros(1), convention, depth, table=True)
+    return jnp.real(z[..., 0]), r
 
 
 def dc_impedance_table(
