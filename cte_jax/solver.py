@@ -260,7 +260,7 @@ class Solution(eqx.Module):
 @dataclasses.dataclass(frozen=True)
 class _Group:
     nodes: np.ndarray  # [J, B] packed node of each branch end
-    halves: np.ndarray  # [J, B] adjacent interior half-point index
+    halves: np.ndarray  # [J, B] adjacent half point = pair (i, i+1) by its left node i
     vessels: np.ndarray  # [J, B]
     sign: np.ndarray  # [B]
     kind: str = "plain"  # "plain", "ring" (row k = ring lesion k) or "web" (row k = web k)
@@ -269,12 +269,7 @@ class _Group:
 @dataclasses.dataclass(frozen=True)
 class _Layout:
     n_nodes: int
-    n_half: int
     node_vessel: np.ndarray
-    half_left: np.ndarray
-    half_vessel: np.ndarray
-    interior: np.ndarray
-    interior_hr: np.ndarray
     first: np.ndarray
     last: np.ndarray
     mid: np.ndarray
@@ -294,14 +289,6 @@ def _layout(topo: Topology, rings: tuple[int, ...] = (), webs: tuple[int, ...] =
     last = off + n_int
     nv = np.asarray(topo.node_vessel, dtype=np.int64)
     n_nodes = topo.n_nodes
-    is_last = np.zeros(n_nodes, bool)
-    is_last[last] = True
-    is_first = np.zeros(n_nodes, bool)
-    is_first[first] = True
-    half_left = np.flatnonzero(~is_last)
-    # Half point of pair (i, i+1) has index i − vessel(i).
-    interior = np.flatnonzero(~is_last & ~is_first)
-    interior_hr = interior - nv[interior]
     groups = []
     lesion_sites = set(rings) | set(webs)
     kinds = [(deg, "plain", None) for deg in (1, 2, 3)]
@@ -318,7 +305,8 @@ def _layout(topo: Topology, rings: tuple[int, ...] = (), webs: tuple[int, ...] =
         nodes, halves, vessels = [], [], []
         for parent, ds in js:
             row_n = [last[parent]] + [first[d] for d in ds]
-            row_h = [last[parent] - 1 - parent] + [first[d] - d for d in ds]
+            # Half point of the pair (i, i+1) = index i (the solver's pair layout).
+            row_h = [last[parent] - 1] + [first[d] for d in ds]
             nodes.append(row_n)
             halves.append(row_h)
             vessels.append([parent, *ds])
@@ -326,14 +314,17 @@ def _layout(topo: Topology, rings: tuple[int, ...] = (), webs: tuple[int, ...] =
         groups.append(
             _Group(np.asarray(nodes), np.asarray(halves), np.asarray(vessels), sign, kind)
         )
+    # The full step computes every node from its neighbouring pairs; each vessel end
+    # must then be set by a boundary condition (inlet, junction or outlet).
+    covered = {int(first[topo.root])} | set(last[np.asarray(topo.terminals, dtype=np.int64)].tolist())
+    for g in groups:
+        covered |= set(g.nodes.ravel().tolist())
+    missing = (set(first.tolist()) | set(last.tolist())) - covered
+    if missing:
+        raise AssertionError(f"vessel end nodes without a boundary condition: {sorted(missing)[:5]}")
     return _Layout(
         n_nodes=n_nodes,
-        n_half=int(n_int.sum()),
         node_vessel=nv,
-        half_left=half_left,
-        half_vessel=nv[half_left],
-        interior=interior,
-        interior_hr=interior_hr,
         first=first,
         last=last,
         mid=first + n_int // 2,
@@ -480,7 +471,6 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     pair_ok = jnp.asarray(lay.node_vessel[:-1] == lay.node_vessel[1:])
     a0h, ehrh, thh, fvh, fbh = (x[pv] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
     thi = thn[1:-1]
-    pair_of_half = np.asarray(lay.half_left)
 
     # Loop-invariant coefficients of the flux on all nodes / half points, computed once
     # per run: B(A) = kb·A^{3/2} − kb0 with kb = (4/9)(Eh/r0)/(ρ√A0), kb0 = (4/9)(Eh/r0)A0/ρ
@@ -500,14 +490,6 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     t_last = jnp.asarray(lay.last[lay.terminals])
     t_prev = t_last - 1
     a0t, ehrt, tht, fvt, fbt = (x[term] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
-    # The full step computes every node from its neighbours' pairs; each vessel end
-    # must then be set by a boundary condition (inlet, junction or outlet).
-    ends = set(lay.first.tolist()) | set(lay.last.tolist())
-    covered = {f_in} | set(lay.last[lay.terminals].tolist())
-    for g in lay.groups:
-        covered |= set(np.asarray(g.nodes).ravel().tolist())
-    if not ends <= covered:
-        raise AssertionError(f"vessel end nodes without a boundary condition: {sorted(ends - covered)[:5]}")
     samples = model.inflow.samples
     k_in = samples.shape[0]
     q_scale = jnp.maximum(jnp.max(jnp.abs(samples)), 1e-30)
@@ -524,7 +506,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         groups.append(
             dict(
                 nodes=jnp.asarray(g.nodes),
-                halves=jnp.asarray(pair_of_half[np.asarray(g.halves)]),
+                halves=jnp.asarray(g.halves),
                 sign=jnp.asarray(g.sign),
                 a0=a0_v[vs],
                 ehr=ehr_v[vs],
