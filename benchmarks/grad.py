@@ -13,13 +13,16 @@ so that its peak resident memory is its own:
 For each: compile time, first call, the best of `--repeat` calls (steady-state
 time), peak RSS (which includes XLA's compilation: also reported just after the
 compile), XLA's buffer account of the compiled run (temporaries + arguments +
-outputs, `memory_analysis()`: the run's own memory) and the machine's load average. The ratio grad / forward is the
-`gradient_cost` of `cte-jax select` (forward included: value_and_grad).
+outputs, `memory_analysis()`: the run's own memory) and the machine's load average.
+Between compiling and running, the compiler's freed heap is handed back to the OS
+(`cte_jax._host.release_host_memory`, as `SensitivityProblem.jacobian` does;
+`--no-release` skips it). The ratio grad / forward is the `gradient_cost` of
+`cte-jax select` (forward included: value_and_grad).
 
 Usage:
     python benchmarks/grad.py [--shared ../shared] [--builtin] [--periods 2]
         [--steps 16384] [--samples 256] [--checkpoint two-level|samples] [--repeat 2]
-        [--json out.json]
+        [--no-release] [--json out.json]
 """
 
 from __future__ import annotations
@@ -36,6 +39,17 @@ from pathlib import Path
 
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _current_rss_mb() -> float:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
 
 
 def _case(opts):
@@ -81,6 +95,11 @@ def _part(opts) -> dict:
     compiled = fn.lower(th).compile()
     t_compile = time.perf_counter() - t0
     rss_compile = _peak_rss_mb()
+    if opts.release:
+        from cte_jax._host import release_host_memory
+
+        release_host_memory()
+    rss_released = _current_rss_mb()
     try:  # XLA's own account of the run's buffers (CPU/GPU backends provide it)
         ma = compiled.memory_analysis()
         temp_mb = (ma.temp_size_in_bytes + ma.argument_size_in_bytes
@@ -101,7 +120,8 @@ def _part(opts) -> dict:
            "n_parameters": ps.size, "build_s": t_build, "compile_s": t_compile,
            "first_call_s": t_first, "run_s": best, "run_cpu_s": best_cpu,
            "checkpoint": opts.checkpoint, "peak_rss_mb": _peak_rss_mb(),
-           "peak_rss_after_compile_mb": rss_compile, "xla_buffers_mb": temp_mb,
+           "peak_rss_after_compile_mb": rss_compile, "rss_before_run_mb": rss_released,
+           "released": opts.release, "xla_buffers_mb": temp_mb,
            "load_avg_1min": os.getloadavg()[0]}
     if opts.part == "forward":
         res["mpap_mmhg"] = float(out)
@@ -124,6 +144,8 @@ def main() -> None:
                     help="SolverSettings.checkpoint (default two-level)")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--no-release", dest="release", action="store_false",
+                    help="keep the compiler's freed heap (no malloc_trim before the run)")
     ap.add_argument("--part", choices=("forward", "grad"), default=None, help=argparse.SUPPRESS)
     opts = ap.parse_args()
     if opts.part is not None:
@@ -135,6 +157,7 @@ def main() -> None:
                str(opts.periods), "--steps", str(opts.steps), "--samples", str(opts.samples),
                "--repeat", str(opts.repeat), "--checkpoint", opts.checkpoint]
         cmd += ["--builtin"] if opts.builtin else []
+        cmd += [] if opts.release else ["--no-release"]
         p = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if p.returncode:
             sys.exit(f"{part} failed:\n{p.stderr[-3000:]}")
@@ -143,7 +166,8 @@ def main() -> None:
         print(f"{part:>8}: {r['network']}, {r['n_vessels']} vessels, {opts.periods} periods at "
               f"T/{opts.steps}: build {r['build_s']:.1f} s, compile {r['compile_s']:.1f} s, "
               f"run {r['run_s']:.2f} s, peak RSS {r['peak_rss_mb']:.0f} MiB (after "
-              f"compile {r['peak_rss_after_compile_mb']:.0f}), XLA buffers "
+              f"compile {r['peak_rss_after_compile_mb']:.0f}, before the run "
+              f"{r['rss_before_run_mb']:.0f}{'' if r['released'] else ' not released'}), XLA buffers "
               f"{r['xla_buffers_mb'] or float('nan'):.0f} MiB (load {r['load_avg_1min']:.1f})")
     f, g = results["forward"], results["grad"]
     ratio = g["run_s"] / f["run_s"]

@@ -174,7 +174,7 @@ def _plain_system(arrays, sign, rho, dt, offset=None):
         j11 = jnp.sum(s * b["dqb"], axis=1)
         j21 = jnp.sum(s * b["e"], axis=1)
         j22 = jnp.sum(s * b["f"], axis=1)
-        return b["q1"], b["a1"], g1, g2, (j11, jnp.zeros_like(j11), j21, j22)
+        return b["q1"], b["a1"], g1, g2, (j11, jnp.zeros_like(j11), j21, j22), b
 
     return system
 
@@ -294,6 +294,8 @@ def solve_junctions(
     loss: RingLoss | WebLoss | None = None,
     q_guess: Float[Array, "2 J"] | None = None,
     offset: Float[Array, "J B"] | None = None,
+    implicit: bool = True,
+    stop_rtol: float = 0.0,
 ) -> tuple[Array, Array, Array, Array, Array, Array]:
     """Solve all junctions of one kind (B = 1 + number of daughters branches).
 
@@ -325,6 +327,20 @@ def solve_junctions(
             instead of static pressure — the energy-consistent condition
             (`Convention.junction_pressure = "total"`); P, P½ are then the (parent's)
             total pressures. None: static-pressure continuity (the reference).
+        implicit: Differentiate the solution by the implicit function theorem
+            (static). The Newton iterations then run on gradient-stopped inputs and
+            one Newton correction at the solution x*, evaluated with the Jacobian held
+            constant and its value subtracted, carries the derivative: its tangent is
+            −J(x*)⁻¹ ∂R/∂θ, the exact derivative of the root, while the returned
+            values are the iterates' bit for bit. The reverse sweep then costs one
+            residual evaluation instead of every iteration (and, at a lesion
+            junction, every line-search trial); it differs from differentiating the
+            unrolled iterations by terms of the order of the residual left after
+            `n_iter` iterations. False: differentiate the unrolled iterations.
+        stop_rtol: With a loss and `implicit`: stop the lesion iterations (at most
+            `n_iter`, at least one) once every junction's flow residual is at most
+            `stop_rtol` × its flow scale (max|q_old| + max|q_half|, ml/s); 0: always
+            `n_iter` iterations (static). Ignored without `implicit`.
 
     Returns:
         (q_new [J, B], a_new [J, B], P, P_half, residual [J], Q [2, J]) where P,
@@ -335,57 +351,153 @@ def solve_junctions(
     """
     arrays = dict(q_old=q_old, a_old=a_old, q_half=q_half, a_half=a_half, r2_half=r2_half,
                   s_half=s_half, theta=theta, a0=a0, ehr=ehr, fv=fv, fb=fb)  # fmt: skip
-    p, ph = p_guess, ph_guess
+    # Everything the residual depends on (traced under vmap/grad): the root's inputs.
+    # (`jax.custom_jvp` must not close over traced values, so the signs travel too.)
+    params = dict(arrays=arrays, offset=offset, loss=loss, rho=rho, dt=dt, sign=sign)
     if loss is None:
-        system = _plain_system(arrays, sign, rho, dt, offset)
-        for _ in range(n_iter):
-            _, _, g1, g2, (j11, _, j21, j22) = system(p, ph)
-            # Jacobian [[j11, 0], [j21, j22]] (G_1 does not depend on P^{n+½}).
-            dp = -g1 / j11
-            dph = -(g2 + j21 * dp) / j22
-            p = p + dp
-            ph = ph + dph
-        q1, a1, g1, g2, _ = system(p, ph)
-        qs = jnp.stack([q1[:, 0], q1[:, 0]])
-        return q1, a1, p, ph, jnp.maximum(jnp.abs(g1), jnp.abs(g2)), qs
 
-    lossy = _lossy_system(arrays, sign, rho, dt, loss, offset)
-    par = {k: (v[:, :1] if v.ndim == 2 else v) for k, v in arrays.items()}
+        def plain(prm):
+            return _plain_system(
+                prm["arrays"], prm["sign"], prm["rho"], prm["dt"], prm["offset"]
+            )
+
+        def solve_plain(prm, x):
+            system = plain(prm)
+            p, ph = x
+            for _ in range(n_iter):
+                _, _, g1, g2, (j11, _, j21, j22), _ = system(p, ph)
+                # Jacobian [[j11, 0], [j21, j22]] (G_1 does not depend on P^{n+½}).
+                dp = -g1 / j11
+                dph = -(g2 + j21 * dp) / j22
+                p = p + dp
+                ph = ph + dph
+            return jnp.stack([p, ph])
+
+        def tangent_plain(x, prm, prm_dot):
+            def residual(prm):
+                _, _, g1, g2, jac, _ = plain(prm)(x[0], x[1])
+                return jnp.stack([g1, g2]), jac
+
+            r, r_dot, (j11, _, j21, j22) = jax.jvp(residual, (prm,), (prm_dot,), has_aux=True)
+            ok = jnp.isfinite(r).all(axis=0) & (jnp.abs(j11 * j22) > 0)
+            ok = ok & jnp.isfinite(j11 * j21 * j22)
+            j11, j22 = jnp.where(ok, j11, 1.0), jnp.where(ok, j22, 1.0)
+            j21 = jnp.where(ok, j21, 0.0)
+            dp = jnp.where(ok, -r_dot[0], 0.0) / j11
+            return jnp.stack([dp, jnp.where(ok, -(r_dot[1] + j21 * dp), 0.0) / j22])
+
+        x = _root(solve_plain, tangent_plain, params, jnp.stack([p_guess, ph_guess]), implicit)
+        q1, a1, g1, g2, _, _ = plain(params)(x[0], x[1])
+        qs = jnp.stack([q1[:, 0], q1[:, 0]])
+        return q1, a1, x[0], x[1], jnp.maximum(jnp.abs(g1), jnp.abs(g2)), qs
+
+    def lossy(prm):
+        return _lossy_system(
+            prm["arrays"], prm["sign"], prm["rho"], prm["dt"], prm["loss"], prm["offset"]
+        )
+
+    def solve_lossy(prm, x):
+        system = lossy(prm)
+        lam = jnp.asarray(LINE_SEARCH)[:, None, None]
+
+        # A rolled loop: unrolled, the iterations (each with its line search) made up
+        # most of a lesion case's program, and its reverse-mode compilation then
+        # needed ~3 GB; the loop costs the forward step nothing measurable.
+        def iteration(x):
+            _, _, r, jac, _ = system(*x)
+            step = jnp.stack(_newton_direction(r, jac))
+            # Line search on the flow residual (ml/s): the largest fraction that
+            # reduces it, else the best one tried (non-finite trials never win).
+            trial = x[None] + lam * step[None]
+            _, _, rt, _, _ = system(*jnp.moveaxis(trial, 1, 0))
+            n0 = jnp.sum(r * r, axis=-1)
+            nt = jnp.sum(rt * rt, axis=-1)
+            nt = jnp.where(jnp.isfinite(nt), nt, jnp.inf)
+            ok = nt <= (1.0 - 1e-4 * lam[:, :, 0]) * n0[None]
+            first = jnp.argmax(ok, axis=0)
+            best = jnp.argmin(nt, axis=0)
+            fracs = jnp.asarray(LINE_SEARCH)
+            any_ok = jnp.any(ok, axis=0)
+            finite = jnp.isfinite(jnp.min(nt, axis=0))
+            frac = jnp.where(any_ok, fracs[first], jnp.where(finite, fracs[best], 0.0))
+            # The squared residual at the new iterate: the chosen trial's.
+            pick = lambda i: jnp.take_along_axis(nt, i[None], axis=0)[0]  # noqa: E731
+            n_new = jnp.where(any_ok, pick(first), jnp.where(finite, pick(best), n0))
+            return x + frac[None] * jnp.where(jnp.isfinite(step), step, 0.0), n_new
+
+        if stop_rtol <= 0.0:
+            return jax.lax.fori_loop(0, n_iter, lambda _, x: iteration(x)[0], x)
+        # Early exit once every junction of the group is converged (the derivative
+        # comes from the root, so the loop need not be reverse-differentiable).
+        q_scale = jnp.max(jnp.abs(prm["arrays"]["q_old"]), axis=1) + jnp.max(
+            jnp.abs(prm["arrays"]["q_half"]), axis=1
+        )
+        tol2 = (stop_rtol * q_scale + 1e-300) ** 2
+
+        def body(c):
+            i, x, _ = c
+            return (i + 1, *iteration(x))
+
+        def cond(c):
+            i, _, n = c
+            return (i < n_iter) & jnp.any(~(n <= tol2))
+
+        n_start = jnp.full(x.shape[1:], jnp.inf)
+        return jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, n_start))[1]
+
+    def tangent_lossy(x, prm, prm_dot):
+        def residual(prm):
+            _, _, r, jac, _ = lossy(prm)(*x)
+            return r, jac
+
+        r, r_dot, jac = jax.jvp(residual, (prm,), (prm_dot,), has_aux=True)
+        # A failed solve (flagged by the residual check) passes no derivative on.
+        ok = jnp.isfinite(r).all(axis=1) & jnp.isfinite(jac).all(axis=(1, 2))
+        ok = ok & jnp.isfinite(jnp.stack(_newton_direction(r, jac))).all(axis=0)
+        eye = jnp.broadcast_to(jnp.eye(4), jac.shape)
+        jac = jnp.where(ok[:, None, None], jac, eye)
+        return jnp.stack(_newton_direction(jnp.where(ok[:, None], r_dot, 0.0), jac))
+
+    p, ph = p_guess, ph_guess
     if q_guess is None:
+        par = {k: (v[:, :1] if v.ndim == 2 else v) for k, v in arrays.items()}
         o0 = 0.0 if offset is None else offset[:, :1]
         b0 = _branches(p[:, None] - o0, ph[:, None] - o0, s=sign[None, :1], rho=rho, dt=dt,
                        **par)  # fmt: skip
         q_guess = jnp.stack([b0["q1"][:, 0], b0["qb"][:, 0]])
-    x = jnp.concatenate([jnp.stack([p, ph]), q_guess])  # [4, J]
-    lam = jnp.asarray(LINE_SEARCH)[:, None, None]
-
-    # A rolled loop: unrolled, the iterations (each with its line search) made up
-    # most of a lesion case's program, and its reverse-mode compilation then needed
-    # ~3 GB; the loop costs the forward step nothing measurable.
-    def iteration(_, x):
-        _, _, r, jac, _ = lossy(*x)
-        step = jnp.stack(_newton_direction(r, jac))
-        # Line search on the flow residual (ml/s): the largest fraction that reduces
-        # it, else the best one tried (non-finite trials never win).
-        trial = x[None] + lam * step[None]
-        _, _, rt, _, _ = lossy(*jnp.moveaxis(trial, 1, 0))
-        n0 = jnp.sum(r * r, axis=-1)
-        nt = jnp.sum(rt * rt, axis=-1)
-        nt = jnp.where(jnp.isfinite(nt), nt, jnp.inf)
-        ok = nt <= (1.0 - 1e-4 * lam[:, :, 0]) * n0[None]
-        first = jnp.argmax(ok, axis=0)
-        best = jnp.argmin(nt, axis=0)
-        fracs = jnp.asarray(LINE_SEARCH)
-        frac = jnp.where(
-            jnp.any(ok, axis=0),
-            fracs[first],
-            jnp.where(jnp.isfinite(jnp.min(nt, axis=0)), fracs[best], 0.0),
-        )
-        return x + frac[None] * jnp.where(jnp.isfinite(step), step, 0.0)
-
-    x = jax.lax.fori_loop(0, n_iter, iteration, x)
-    q1, a1, r, _, _ = lossy(*x)
+    x0 = jnp.concatenate([jnp.stack([p, ph]), q_guess])  # [4, J]
+    stop_rtol = stop_rtol if implicit else 0.0
+    x = _root(solve_lossy, tangent_lossy, params, x0, implicit)
+    q1, a1, r, _, _ = lossy(params)(*x)
     return q1, a1, x[0], x[1], jnp.max(jnp.abs(r), axis=1), x[2:]
+
+
+def _root(solve, tangent, params, x0, implicit: bool):
+    """x* = solve(params, x0), differentiated by the implicit function theorem.
+
+    With `implicit`, x* is a `jax.custom_jvp` function of `params` whose tangent
+    is `tangent(x*, params, params_dot)` = −J(x*)⁻¹ (∂R/∂params · params_dot), the
+    derivative of the exact root (the guess x0 gets none). The forward pass runs
+    `solve` alone; linearised for reverse mode, the iterations leave nothing on
+    the tape and the reverse sweep costs one residual evaluation. `tangent` must be
+    linear in params_dot (masks only from primal values) so that reverse mode can
+    transpose it. Without `implicit` the fixed iterations are differentiated as
+    written.
+    """
+    if not implicit:
+        return solve(params, x0)
+
+    @jax.custom_jvp
+    def root(params, x0):
+        return solve(params, x0)
+
+    @root.defjvp
+    def _(primals, tangents):
+        params, x0 = primals
+        x = solve(params, x0)
+        return x, tangent(x, params, tangents[0])
+
+    return root(params, x0)
 
 
 def junction_system(
@@ -411,7 +523,7 @@ def junction_system(
     Returns:
         (G_1, G_2, a_new [J, B], (J11, J12, J21, J22)), J_ik = ∂G_i/∂(P, P^{n+½})_k.
     """
-    _, a1, g1, g2, jac = _plain_system(arrays, sign, rho, dt)(p, ph)
+    _, a1, g1, g2, jac, _ = _plain_system(arrays, sign, rho, dt)(p, ph)
     return g1, g2, a1, jac
 
 

@@ -66,6 +66,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._host import release_host_memory
 from .analysis.perfusion import (
     TissueAssignment,
     assign_tissue,
@@ -614,8 +615,10 @@ class SensitivityProblem:
             return y, (y, sol.status, sol.periods, sol.stats.last_sse_mmhg2)
 
         jac = jax.jacrev if mode == "rev" else jax.jacfwd
-        J, (y, status, periods, sse) = jax.block_until_ready(
-            eqx.filter_jit(jac(f, has_aux=True))(th))
+        compiled = eqx.filter_jit(jac(f, has_aux=True)).lower(th).compile()
+        # The compiler's freed heap would otherwise stay resident under the run's tape.
+        release_host_memory()
+        J, (y, status, periods, sse) = jax.block_until_ready(compiled(th))
         t = time.perf_counter() - t0
         y = np.asarray(y)
         Jn = np.asarray(J)

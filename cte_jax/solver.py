@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from .junctions import RingLoss, WebLoss, solve_junctions
+from .junctions import RingLoss, WebLoss, _root, solve_junctions
 from .lesions import G_WEB, check_lesions, ring_coefficients
 from .model import Model
 from .network import Topology
@@ -90,6 +90,19 @@ class SolverSettings:
             (memory ∝ periods × samples_per_period × step state — the outlet's
             block state and block sums are not part of it; one recomputation
             fewer). `False`: nothing (every step's residuals are stored).
+        newton_gradient: How reverse and forward mode differentiate the per-step
+            Newton solves (junctions, lesion junctions, outlets). `"implicit"`: by
+            the implicit function theorem at the computed root (one residual
+            evaluation in the reverse sweep instead of every iteration and
+            line-search trial; see
+            [`solve_junctions`][cte_jax.junctions.solve_junctions]); exact for the
+            converged root, and within the Newton residual of the unrolled
+            derivative. `"unrolled"`: differentiate the fixed iterations as
+            written. Forward values are identical up to `lesion_stop_rtol`.
+        lesion_stop_rtol: With `newton_gradient="implicit"`, a lesion junction
+            group stops iterating (after at least one of its `lesion_iters`
+            iterations) once every junction's flow residual is below this times
+            its flow scale; 0 always runs `lesion_iters` iterations.
         progress: Optional host callback `f(period, sse_mmhg2)` called after each
             period (via `jax.debug.callback`; for progress bars, not under vmap).
     """
@@ -106,6 +119,8 @@ class SolverSettings:
     cfl_max: float = 1.0
     block_samples: int = 32
     checkpoint: bool | str = True
+    newton_gradient: str = "implicit"
+    lesion_stop_rtol: float = 1e-12
     progress: Callable[[int, float], None] | None = None
 
     def __post_init__(self):
@@ -127,6 +142,13 @@ class SolverSettings:
             raise ValueError(
                 f"checkpoint must be True, False or 'samples', got {self.checkpoint!r}"
             )
+        if self.newton_gradient not in ("implicit", "unrolled"):
+            raise ValueError(
+                "newton_gradient must be 'implicit' or 'unrolled', got "
+                f"{self.newton_gradient!r}"
+            )
+        if not self.lesion_stop_rtol >= 0.0:
+            raise ValueError(f"lesion_stop_rtol must be ≥ 0, got {self.lesion_stop_rtol}")
         if self.fixed_periods is not None and self.fixed_periods < 1:
             raise ValueError("fixed_periods must be ≥ 1")
         if self.junction_iters < 1 or self.outlet_iters < 1 or self.lesion_iters < 1:
@@ -500,6 +522,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     if (lay.rings, lay.webs) != _lesion_sites(model):
         raise ValueError("the layout's lesion sites differ from the model's (use _layout(topo, *_lesion_sites(model)))")
     total_pressure = model.convention.junction_pressure == "total"
+    implicit = settings.newton_gradient == "implicit"
     groups = []
     for g in lay.groups:
         vs = jnp.asarray(g.vessels)
@@ -597,6 +620,8 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
                 loss=g["loss"],
                 q_guess=None if g["loss"] is None else qg,
                 offset=offset,
+                implicit=implicit,
+                stop_rtol=settings.lesion_stop_rtol,
             )
             qn = qn.at[nodes].set(q1)
             an = an.at[nodes].set(a1)
@@ -618,13 +643,25 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         u_r = q_r / a_r
         ca, cb = outlet.affine(oconst, ctx, st.outlet, n, dt)
         w = c_r - u_r
-        x = al
-        for _ in range(settings.outlet_iters):
-            sq = jnp.sqrt(x / a0t)
-            p_tot = p0 + (4.0 / 3.0) * ehrt * (sq - 1.0)
+
+        def outlet_residual(x, ca, cb, w, q_r, a_r, hp_r, a0t, ehrt, p0):
+            p_tot = p0 + (4.0 / 3.0) * ehrt * (jnp.sqrt(x / a0t) - 1.0)
             f = x + (ca * p_tot + cb - q_r) / w - a_r - hp_r * dt
-            df = 1.0 + ca * (2.0 / 3.0) * ehrt / jnp.sqrt(x * a0t) / w
-            x = x - f / df
+            return f, 1.0 + ca * (2.0 / 3.0) * ehrt / jnp.sqrt(x * a0t) / w
+
+        def solve_outlet(args, x):
+            for _ in range(settings.outlet_iters):
+                f, df = outlet_residual(x, *args)
+                x = x - f / df
+            return x
+
+        def tangent_outlet(x, args, args_dot):
+            (f, df), (f_dot, _) = jax.jvp(lambda a: outlet_residual(x, *a), (args,), (args_dot,))
+            ok = jnp.isfinite(f) & jnp.isfinite(df) & (df != 0.0)
+            return jnp.where(ok, -f_dot, 0.0) / jnp.where(ok, df, 1.0)
+
+        x = _root(solve_outlet, tangent_outlet, (ca, cb, w, q_r, a_r, hp_r, a0t, ehrt, p0), al,
+                  implicit)  # fmt: skip
         p_out = p0 + pel(x, a0t, ehrt)
         q_out = ca * p_out + cb
         ores = jnp.max(jnp.abs(x + (q_out - q_r) / w - a_r - hp_r * dt) / a0t)

@@ -346,6 +346,58 @@ def test_grad_of_mpa_and_ffr_wrt_every_lesion_matches_central_differences():
     assert jac[1, 1] < 0  # the ring's own FFR falls with its severity
 
 
+@pytest.mark.parametrize(
+    "convention",
+    [CONSISTENT, pytest.param(COLEBANK2021, marks=pytest.mark.slow)],
+    ids=["consistent", "colebank2021"],
+)
+def test_implicit_newton_derivative_equals_unrolled_and_jvp_equals_vjp(convention):
+    """The implicit-function derivative of the per-step Newton solves (junctions,
+    lesion junctions with their line search, outlets) equals differentiating the
+    unrolled iterations (they differ by the residual left after the fixed
+    iterations), forward and reverse mode agree, and the forward values agree to
+    round-off (also with the early exit of converged lesion junctions). Parameters: both ring severities, log K_perm of the web and the
+    radius of vessel 3 (a trifurcation daughter)."""
+    template = lesion_model(convention=convention)
+    s = SET.replace(fixed_periods=1, samples_per_period=32)
+
+    def outputs(theta, settings):
+        m = with_lesion_values(template, severity=theta[:2], k_perm=jnp.exp(theta[2:3]))
+        m = eqx.tree_at(lambda m: m.network.radius, m, m.network.radius.at[3].set(theta[3]))
+        sol = simulate(m, settings=settings)
+        return jnp.stack([mpa_mean_mmhg(m, sol), lesion_ffr(m, sol)[1]]), sol
+
+    theta = jnp.array([0.6, 0.8, np.log(0.02), 0.3])
+    unrolled = s.replace(newton_gradient="unrolled")
+
+    def jac(mode, settings):
+        f = lambda t: (lambda y, sol: (y, (y, sol.p, sol.status)))(*outputs(t, settings))  # noqa: E731
+        j, aux = jax.jit(mode(f, has_aux=True))(theta)
+        return np.asarray(j), aux
+
+    rev_i, (y_i, p_i, status) = jac(jax.jacrev, s)
+    rev_u, (y_u, p_u, _) = jac(jax.jacrev, unrolled)
+    fwd_i, _ = jac(jax.jacfwd, s)
+    assert int(status) == Status.OK
+    # Forward values: the modes run the same equations (the implicit mode's early exit
+    # of converged lesion junctions, lesion_stop_rtol, changes only round-off).
+    fixed = s.replace(lesion_stop_rtol=0.0)
+    y_f, sol_f = jax.jit(lambda t: outputs(t, fixed))(theta)
+    for p, y in ((p_i, y_i), (sol_f.p, y_f)):
+        np.testing.assert_allclose(np.asarray(p), np.asarray(p_u), rtol=1e-10, atol=0)
+        np.testing.assert_allclose(np.asarray(y), np.asarray(y_u), rtol=1e-11, atol=0)
+    assert np.all(np.isfinite(rev_i)) and np.all(np.abs(rev_i[0]) > 0)
+    np.testing.assert_allclose(rev_i, rev_u, rtol=1e-7, atol=1e-12 * np.abs(rev_u).max())
+    np.testing.assert_allclose(fwd_i, rev_i, rtol=1e-10, atol=1e-14 * np.abs(rev_i).max())
+
+
+def test_solver_settings_reject_an_unknown_newton_gradient():
+    with pytest.raises(ValueError, match="newton_gradient"):
+        SolverSettings(newton_gradient="adjoint")
+    with pytest.raises(ValueError, match="lesion_stop_rtol"):
+        SolverSettings(lesion_stop_rtol=-1.0)
+
+
 # ------------------------------------------------------------------ checks and scenarios
 
 
