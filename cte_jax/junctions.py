@@ -28,6 +28,14 @@ Jacobian, batched over all junctions of one kind (joint, bifurcation,
 trifurcation). The solution is the reference's (same equations); the cost is a
 few elementwise operations per junction.
 
+**Derivatives.** By default the root is differentiated by the implicit function
+theorem, not through the iterations: the solve is a `jax.custom_jvp` function of the
+junction's inputs θ whose tangent is ẋ = −J(x*)⁻¹ (∂R/∂θ) θ̇ at the computed root x*,
+with the same analytic Jacobian. Reverse mode then records one residual evaluation
+per solve (not every iteration and line-search trial), the derivative is that of the
+exact root, and the loop need not be differentiable — so lesion junctions may leave
+it once converged (`stop_rtol`).
+
 **Lesion junctions** (DESIGN.md §5). A lumped loss Δp between the parent and every
 daughter replaces item 4 by p_daughter = p_parent − Δp at n+½ and n+1, Δp evaluated
 with the *parent's* boundary flow and area at the same time level:
