@@ -336,15 +336,14 @@ def solve_junctions(
             (`Convention.junction_pressure = "total"`); P, P½ are then the (parent's)
             total pressures. None: static-pressure continuity (the reference).
         implicit: Differentiate the solution by the implicit function theorem
-            (static). The Newton iterations then run on gradient-stopped inputs and
-            one Newton correction at the solution x*, evaluated with the Jacobian held
-            constant and its value subtracted, carries the derivative: its tangent is
-            −J(x*)⁻¹ ∂R/∂θ, the exact derivative of the root, while the returned
-            values are the iterates' bit for bit. The reverse sweep then costs one
-            residual evaluation instead of every iteration (and, at a lesion
-            junction, every line-search trial); it differs from differentiating the
-            unrolled iterations by terms of the order of the residual left after
-            `n_iter` iterations. False: differentiate the unrolled iterations.
+            (static): the root is a `jax.custom_jvp` function of the inputs whose
+            tangent is −J(x*)⁻¹ ∂R/∂θ at the computed root x* (the guesses get
+            none), so the forward pass runs the iterations alone and the reverse
+            sweep costs one residual evaluation instead of every iteration (and, at
+            a lesion junction, every line-search trial). It is the derivative of the
+            exact root and differs from differentiating the unrolled iterations by
+            terms of the order of the residual left after them. False:
+            differentiate the unrolled iterations.
         stop_rtol: With a loss and `implicit`: stop the lesion iterations (at most
             `n_iter`, at least one) once every junction's flow residual is at most
             `stop_rtol` × its flow scale (max|q_old| + max|q_half|, ml/s); 0: always
@@ -403,6 +402,9 @@ def solve_junctions(
         return _lossy_system(
             prm["arrays"], prm["sign"], prm["rho"], prm["dt"], prm["loss"], prm["offset"]
         )
+
+    # Without the implicit derivative the loop must stay reverse-differentiable.
+    stop_rtol = stop_rtol if implicit else 0.0
 
     def solve_lossy(prm, x):
         system = lossy(prm)
@@ -474,7 +476,6 @@ def solve_junctions(
                        **par)  # fmt: skip
         q_guess = jnp.stack([b0["q1"][:, 0], b0["qb"][:, 0]])
     x0 = jnp.concatenate([jnp.stack([p, ph]), q_guess])  # [4, J]
-    stop_rtol = stop_rtol if implicit else 0.0
     x = _root(solve_lossy, tangent_lossy, params, x0, implicit)
     q1, a1, r, _, _ = lossy(params)(*x)
     return q1, a1, x[0], x[1], jnp.max(jnp.abs(r), axis=1), x[2:]
