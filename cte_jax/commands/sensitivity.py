@@ -153,7 +153,8 @@ def run(args: argparse.Namespace) -> int:
         "parameter_groups": list(args.params), "n_parameters": ps.size,
         "outputs": list(res.output_names), "values": dict(zip(res.output_names, res.values)),
         "mode": res.mode, "method": "exact derivative of the fixed-period discrete map "
-        f"({'jax.jacrev, checkpointed reverse mode' if res.mode == 'rev' else 'jax.jacfwd'})",
+        f"({'jax.jacrev, checkpointed reverse mode' if res.mode == 'rev' else 'jax.jacfwd'}; "
+        f"Newton solves: {settings.newton_gradient} derivative)",
         "status": res.status, "last_sse_mmhg2": res.last_sse_mmhg2,
         "build_time_s": t_build, "jacobian_time_s": res.wall_time_s, "lesions": lesion_info,
     })  # fmt: skip
