@@ -182,7 +182,7 @@ def _plain_system(arrays, sign, rho, dt, offset=None):
         j11 = jnp.sum(s * b["dqb"], axis=1)
         j21 = jnp.sum(s * b["e"], axis=1)
         j22 = jnp.sum(s * b["f"], axis=1)
-        return b["q1"], b["a1"], g1, g2, (j11, jnp.zeros_like(j11), j21, j22), b
+        return b["q1"], b["a1"], g1, g2, (j11, jnp.zeros_like(j11), j21, j22)
 
     return system
 
@@ -372,7 +372,7 @@ def solve_junctions(
             system = plain(prm)
             p, ph = x
             for _ in range(n_iter):
-                _, _, g1, g2, (j11, _, j21, j22), _ = system(p, ph)
+                _, _, g1, g2, (j11, _, j21, j22) = system(p, ph)
                 # Jacobian [[j11, 0], [j21, j22]] (G_1 does not depend on P^{n+½}).
                 dp = -g1 / j11
                 dph = -(g2 + j21 * dp) / j22
@@ -382,7 +382,7 @@ def solve_junctions(
 
         def tangent_plain(x, prm, prm_dot):
             def residual(prm):
-                _, _, g1, g2, jac, _ = plain(prm)(x[0], x[1])
+                _, _, g1, g2, jac = plain(prm)(x[0], x[1])
                 return jnp.stack([g1, g2]), jac
 
             r, r_dot, (j11, _, j21, j22) = jax.jvp(residual, (prm,), (prm_dot,), has_aux=True)
@@ -394,7 +394,7 @@ def solve_junctions(
             return jnp.stack([dp, jnp.where(ok, -(r_dot[1] + j21 * dp), 0.0) / j22])
 
         x = _root(solve_plain, tangent_plain, params, jnp.stack([p_guess, ph_guess]), implicit)
-        q1, a1, g1, g2, _, _ = plain(params)(x[0], x[1])
+        q1, a1, g1, g2, _ = plain(params)(x[0], x[1])
         qs = jnp.stack([q1[:, 0], q1[:, 0]])
         return q1, a1, x[0], x[1], jnp.maximum(jnp.abs(g1), jnp.abs(g2)), qs
 
@@ -532,7 +532,7 @@ def junction_system(
     Returns:
         (G_1, G_2, a_new [J, B], (J11, J12, J21, J22)), J_ik = ∂G_i/∂(P, P^{n+½})_k.
     """
-    _, a1, g1, g2, jac, _ = _plain_system(arrays, sign, rho, dt)(p, ph)
+    _, a1, g1, g2, jac = _plain_system(arrays, sign, rho, dt)(p, ph)
     return g1, g2, a1, jac
 
 

@@ -660,11 +660,11 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
             ok = jnp.isfinite(f) & jnp.isfinite(df) & (df != 0.0)
             return jnp.where(ok, -f_dot, 0.0) / jnp.where(ok, df, 1.0)
 
-        x = _root(solve_outlet, tangent_outlet, (ca, cb, w, q_r, a_r, hp_r, a0t, ehrt, p0), al,
-                  implicit)  # fmt: skip
+        o_args = (ca, cb, w, q_r, a_r, hp_r, a0t, ehrt, p0)
+        x = _root(solve_outlet, tangent_outlet, o_args, al, implicit)
         p_out = p0 + pel(x, a0t, ehrt)
         q_out = ca * p_out + cb
-        ores = jnp.max(jnp.abs(x + (q_out - q_r) / w - a_r - hp_r * dt) / a0t)
+        ores = jnp.max(jnp.abs(outlet_residual(x, *o_args)[0]) / a0t)
         an = an.at[t_last].set(x)
         qn = qn.at[t_last].set(q_out)
         out_new = outlet.update(oconst, ctx, st.outlet, p_out, q_out, n, dt)
