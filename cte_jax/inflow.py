@@ -109,6 +109,30 @@ class Inflow(eqx.Module):
         """Mean flow over the period, i.e. the cardiac output (ml/s)."""
         return jnp.mean(self.samples)
 
+    def resample(self, n_samples: int) -> Inflow:
+        """The same waveform on `n_samples` uniform samples by a periodic cubic spline.
+
+        The solver interpolates the samples linearly between steps; for a coarsely
+        sampled smooth waveform (e.g. 100 samples per beat, 11 ms apart) the linear
+        interpolant cuts the systolic peak and shifts the upstroke by a fraction of a
+        sample. Resampling once with a C² periodic spline through the given samples
+        removes that O(Δt_s²) error; the given samples are kept exactly when
+        `n_samples` is a multiple of their number. Host-side (not traced).
+
+        Raises:
+            InflowError: for `n_samples` < 4.
+        """
+        from scipy.interpolate import CubicSpline
+
+        n = int(n_samples)
+        if n < 4:
+            raise InflowError(f"an inflow needs at least 4 samples per period, got {n}")
+        q = np.asarray(self.samples, dtype=np.float64)
+        k = q.size
+        t = np.arange(k + 1) * self.period / k
+        spline = CubicSpline(t, np.append(q, q[0]), bc_type="periodic")
+        return Inflow.from_samples(spline(np.arange(n) * self.period / n), self.period)
+
 
 DEFAULT_CARDIAC_OUTPUT: float = 90.0
 """Default mean flow of [`parametric_inflow`][cte_jax.inflow.parametric_inflow]:

@@ -333,6 +333,31 @@ def test_inflow_sanity():
         Inflow.from_time_series([0.0, 0.2, 0.1, 0.5, 0.85], [1, 2, 3, 4, 5])
 
 
+
+def test_inflow_resample_spline_converges_and_keeps_samples():
+    """Periodic spline resampling: the given samples are kept, the error against a
+    smooth analytic waveform falls as h⁴ (cubic spline), linear interpolation's as h²."""
+    period = 1.1
+
+    def wave(t):
+        w = 2 * np.pi * t / period
+        return 5.0 + 3.0 * np.sin(w) + 1.5 * np.cos(3 * w + 0.4)
+
+    fine_t = np.arange(1000) * period / 1000
+    errs_spline, errs_linear = [], []
+    for k in (50, 100):
+        coarse = Inflow.from_samples(wave(np.arange(k) * period / k), period)
+        fine = coarse.resample(1000)
+        assert fine.n_samples == 1000 and fine.period == period
+        np.testing.assert_allclose(np.asarray(fine.samples[:: 1000 // k]), np.asarray(coarse.samples), atol=1e-12)
+        errs_spline.append(np.max(np.abs(np.asarray(fine.samples) - wave(fine_t))))
+        errs_linear.append(np.max(np.abs(np.asarray(coarse(fine_t)) - wave(fine_t))))
+    assert np.log2(errs_spline[0] / errs_spline[1]) > 3.7
+    assert 1.8 < np.log2(errs_linear[0] / errs_linear[1]) < 2.2
+    assert errs_spline[1] < 1e-2 * errs_linear[1]
+    with pytest.raises(ValueError, match="at least 4"):
+        coarse.resample(3)
+
 # ------------------------------------------------------------------ run-time status
 
 

@@ -10,6 +10,10 @@ columns t (s), Q (m³/s) over one cycle, both ends included.
 
 The benchmark's wall law P = P_ext + β(√A − √A0) with β = (4/3)√π E h0 / A0 is eq. 7
 with Eh/r0 = E h0 / R0, which is what [`OpenBFCase.ehr`][cte_jax.io.OpenBFCase] holds.
+openBF reads R0 as the radius at P = P_ext = 0 (build the model with p0 = 0). The
+benchmark cases' published walls are instead given at the diastolic pressure; the
+YAML's R0 is their zero-pressure radius and its h0 is rounded (docs/solver.md,
+"Boileau et al. 2015").
 
 Unit factors (SI → cgs): length ×100, pressure ×10 (Pa → dyn/cm²), density ×1e-3,
 viscosity ×10, flow ×1e6 (m³/s → ml/s), resistance ×1e-5 (Pa·s/m³ → dyn·s/cm⁵),
