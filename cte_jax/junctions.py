@@ -101,9 +101,12 @@ class RingLoss(eqx.Module):
         """(Δp, ∂Δp/∂q, ∂Δp/∂A) at flow q, area a (dyn/cm²); q_n: flow at n, tau: Δt."""
         qa = jnp.abs(q) * q
         inv_a = 1.0 / a
-        dp = (self.a1 * q + self.a2 * qa) * inv_a * inv_a + self.a3 * (q - q_n) * inv_a / tau
-        dq = (self.a1 + 2.0 * self.a2 * jnp.abs(q)) * inv_a * inv_a + self.a3 * inv_a / tau
-        da = -2.0 * (self.a1 * q + self.a2 * qa) * inv_a**3 - self.a3 * (q - q_n) * inv_a**2 / tau
+        inv_a2 = inv_a * inv_a
+        visc = (self.a1 * q + self.a2 * qa) * inv_a2
+        inert = self.a3 * (1.0 / tau) * inv_a
+        dp = visc + inert * (q - q_n)
+        dq = (self.a1 + 2.0 * self.a2 * jnp.abs(q)) * inv_a2 + inert
+        da = -(2.0 * visc + inert * (q - q_n)) * inv_a
         return dp, dq, da
 
 
@@ -125,12 +128,13 @@ class WebLoss(eqx.Module):
     def __call__(self, q, a, q_n, tau):
         """(Δp, ∂Δp/∂q, ∂Δp/∂A) at flow q, area a (q_n, tau unused)."""
         del q_n, tau
-        u = q / a
+        inv_a = 1.0 / a
+        u = q * inv_a
         g = jnp.abs(u) * u if self.signed_square else u * u
         dg = 2.0 * jnp.abs(u) if self.signed_square else 2.0 * u
         dp = self.linear * u + self.quadratic * g
-        slope = self.linear + self.quadratic * dg
-        return dp, slope / a, -slope * u / a
+        slope = (self.linear + self.quadratic * dg) * inv_a
+        return dp, slope, -slope * u
 
 
 def area_of_pressure(p, a0, ehr):
@@ -141,24 +145,40 @@ def area_of_pressure(p, a0, ehr):
 
 def _branches(p, ph, *, q_old, a_old, q_half, a_half, r2_half, s_half, theta, s, a0, ehr,
               fv, fb, rho, dt):
-    """Branch values and their derivatives at per-branch pressures p (n+1), ph (n+½)."""
-    a1, da1 = area_of_pressure(p, a0, ehr)
-    qg = q_half - (a1 - a_old) / (s * theta)
-    dqg = -da1 / (s * theta)
-    ahh, dahh = area_of_pressure(ph, a0, ehr)
+    """Branch values and their derivatives at per-branch pressures p (n+1), ph (n+½).
+
+    Written with one division and one square root per branch and call (1/A_g and
+    √A_g; the reciprocals of the parameters are loop invariants that XLA hoists out
+    of the time loop): at ~300 junction branches solved 4–7 times per step, the
+    divisions of the direct form cost more than the Lax–Wendroff interior.
+    """
+    r_ehr = 1.0 / ehr
+    r_st = 1.0 / (s * theta)
+    r_sa0 = 1.0 / jnp.sqrt(a0)
+    # A(p) = A0 (1 + 3p/(4 Eh/r0))², dA/dp = (3/2)(A0/(Eh/r0)) (1 + …) (eq. 7 inverted).
+    sp = 1.0 + 0.75 * p * r_ehr
+    a1 = a0 * sp * sp
+    da1 = 1.5 * a0 * r_ehr * sp
+    qg = q_half - (a1 - a_old) * r_st
+    dqg = -da1 * r_st
+    sh = 1.0 + 0.75 * ph * r_ehr
+    ahh = a0 * sh * sh
+    dahh = 1.5 * a0 * r_ehr * sh
     ag = 2.0 * ahh - a_half
     dag = 2.0 * dahh
     sq_ag = jnp.sqrt(ag)
-    bflux = (4.0 / 9.0) * ehr / rho * (ag * sq_ag / jnp.sqrt(a0) - a0)
-    c2 = (2.0 / 3.0) * ehr / rho * jnp.sqrt(ag / a0)
+    r_ag = 1.0 / ag
+    u = qg * r_ag
+    kb = (4.0 / 9.0) * ehr / rho
+    bflux = kb * (ag * sq_ag * r_sa0 - a0)
+    c2 = (2.0 / 3.0) * ehr / rho * sq_ag * r_sa0
     fric = fv + fb * sq_ag
-    r2g = qg * qg / ag + bflux
-    sg = -fric * qg / ag
+    r2g = qg * u + bflux
+    sg = -fric * u
     q1 = q_old - s * theta * (r2g - r2_half) + 0.5 * dt * (sg + s_half)
-    dq1_dqg = -s * theta * (2.0 * qg / ag) - 0.5 * dt * fric / ag
-    dq1_dag = -s * theta * (c2 - (qg / ag) ** 2) + 0.5 * dt * (
-        fv * qg / (ag * ag) + 0.5 * fb * qg / (ag * sq_ag)
-    )
+    dq1_dqg = -s * theta * (2.0 * u) - 0.5 * dt * fric * r_ag
+    # ∂S/∂A_g = q (f_v + ½ f_b √A_g) / A_g².
+    dq1_dag = -s * theta * (c2 - u * u) + 0.5 * dt * (u * r_ag) * (fv + 0.5 * fb * sq_ag)
     return dict(
         a1=a1, da1=da1, qb=0.5 * (q_half + qg), dqb=0.5 * dqg, ahh=ahh, dahh=dahh,
         q1=q1, e=dq1_dqg * dqg, f=dq1_dag * dag,
@@ -274,9 +294,9 @@ def _newton_direction(r, jac):
     a22 = jac[:, 1, 1] + jac[:, 1, 2] * c3h
     b1 = -r[:, 0] + jac[:, 0, 2] * r[:, 2]
     b2 = -r[:, 1] + jac[:, 1, 2] * r[:, 2] + jac[:, 1, 3] * r[:, 3]
-    det = a11 * a22 - a12 * a21
-    dp = (b1 * a22 - a12 * b2) / det
-    dph = (a11 * b2 - a21 * b1) / det
+    inv_det = 1.0 / (a11 * a22 - a12 * a21)
+    dp = (b1 * a22 - a12 * b2) * inv_det
+    dph = (a11 * b2 - a21 * b1) * inv_det
     return dp, dph, -r[:, 2] + c3p * dp + c3h * dph, -r[:, 3] + c4p * dp
 
 
