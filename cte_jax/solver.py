@@ -170,7 +170,7 @@ class Stats(eqx.Module):
     Attributes:
         max_junction_residual: Largest junction flow residual (ml/s) over the run.
         max_outlet_residual: Largest outlet characteristic residual (relative to A0).
-        max_cfl: Largest Courant number (|u| + c)Δt/h seen.
+        max_cfl: Largest Courant number (|u| + c)Δt/h at the end of a sample.
         last_sse_mmhg2: Convergence measure between the last two periods (mmHg²).
         steps: Number of time steps taken.
         failed_step: Step at which the status became non-OK (−1 if never).
@@ -669,17 +669,14 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         qn = qn.at[t_last].set(q_out)
         out_new = outlet.update(oconst, ctx, st.outlet, p_out, q_out, n, dt)
         dacc = outlet.accumulate(oconst, p_out, n)
-        # Run-time checks, first failure wins; a failed state stays frozen.
-        # One reduction for all three node checks: the Courant number where the node
-        # is finite with A > 0, else a marker (1e300: A ≤ 0, inf: non-finite).
+        # Run-time checks, first failure wins; a failed state stays frozen. Every
+        # step: finite with A > 0 (one reduction: a marker 1e300 where A ≤ 0, inf
+        # where non-finite) and the Newton residuals; the Courant number once per
+        # sample (`check_cfl`).
         fin_i = jnp.isfinite(qn) & jnp.isfinite(an)
-        pos_i = an > 0
-        a_safe = jnp.where(pos_i, an, a0n)
-        cfl_i = (jnp.abs(qn / a_safe) + jnp.sqrt(kcn * jnp.sqrt(a_safe))) * thn
-        worst = jnp.max(jnp.where(fin_i, jnp.where(pos_i, cfl_i, 1e300), jnp.inf))
+        worst = jnp.max(jnp.where(fin_i, jnp.where(an > 0, 0.0, 1e300), jnp.inf))
         finite = worst < jnp.inf
         positive = worst < 1e300
-        cfl = jnp.where(positive, worst, 0.0)
         newton_bad = (jres > settings.newton_rtol * q_scale) | (ores > settings.newton_rtol)
         newton_bad = newton_bad | ~jnp.isfinite(jres) | ~jnp.isfinite(ores)
         code = jnp.where(
@@ -688,11 +685,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
             jnp.where(
                 ~positive,
                 Status.NEGATIVE_AREA,
-                jnp.where(
-                    cfl > settings.cfl_max,
-                    Status.CFL_VIOLATED,
-                    jnp.where(newton_bad, Status.NEWTON_RESIDUAL, Status.OK),
-                ),
+                jnp.where(newton_bad, Status.NEWTON_RESIDUAL, Status.OK),
             ),
         ).astype(jnp.int32)
         was_ok = st.status == Status.OK
@@ -711,7 +704,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
             # The failing step's values are kept too: they say why it failed.
             max_jres=jnp.where(was_ok, jnp.maximum(st.max_jres, jres), st.max_jres),
             max_ores=jnp.where(was_ok, jnp.maximum(st.max_ores, ores), st.max_ores),
-            max_cfl=jnp.where(was_ok, jnp.maximum(st.max_cfl, cfl), st.max_cfl),
+            max_cfl=st.max_cfl,
         )
         frozen = jax.tree_util.tree_map(
             lambda a, b: jnp.where(now_ok, a, b),
@@ -747,6 +740,26 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     probe = jnp.stack([jnp.asarray(lay.first), jnp.asarray(lay.mid), jnp.asarray(lay.last)])
     probe_v = nv[probe]
 
+    def check_cfl(st: _State) -> _State:
+        """Courant number (|u| + c)Δt/h of the state, checked once per sample.
+
+        Evaluated every step it was ~9 % of the step (three square roots and a
+        division per node); the CFL instability of Lax–Wendroff grows over many
+        steps, so a violation is still caught, at the end of the sample in which
+        it starts, on a state that is finite with A > 0 (that is checked every step).
+        """
+        a = jnp.where(st.a > 0, st.a, a0n)
+        cfl = jnp.max((jnp.abs(st.q / a) + jnp.sqrt(kcn * jnp.sqrt(a))) * thn)
+        cfl = jnp.where(jnp.isfinite(cfl), cfl, 0.0)
+        was_ok = st.status == Status.OK
+        bad = was_ok & (cfl > settings.cfl_max)
+        return dataclasses.replace(
+            st,
+            status=jnp.where(bad, jnp.int32(Status.CFL_VIOLATED), st.status),
+            failed_step=jnp.where(bad, st.step, st.failed_step),
+            max_cfl=jnp.where(was_ok, jnp.maximum(st.max_cfl, cfl), st.max_cfl),
+        )
+
     def record(st: _State):
         a = st.a[probe]
         p = p0 + pel(a, a0_v[probe_v], ehr_v[probe_v])
@@ -759,7 +772,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         bstate, sstate = outlet.end_block(oconst, ctx, st.outlet_block, st.outlet, acc)
         return eqx.tree_at(lambda s: (s.outlet_block, s.outlet), st, (bstate, sstate))
 
-    return step, init, record, dt, begin, end, outlet.accumulator
+    return step, init, record, dt, begin, end, outlet.accumulator, check_cfl
 
 
 def _tree_add(x: Any, y: Any) -> Any:
@@ -767,7 +780,7 @@ def _tree_add(x: Any, y: Any) -> Any:
 
 
 def _period_runner(model: Model, settings: SolverSettings, lay: _Layout):
-    step, init, record, dt, begin, end, acc_zero = _make_step(model, settings, lay)
+    step, init, record, dt, begin, end, acc_zero, check_cfl = _make_step(model, settings, lay)
     n_sub = settings.steps_per_sample
     n_blocks = settings.samples_per_period // settings.block_samples
 
@@ -781,6 +794,7 @@ def _period_runner(model: Model, settings: SolverSettings, lay: _Layout):
             return (s, _tree_add(acc, d)), None
 
         st, acc = jax.lax.scan(body, (st, acc_zero()), None, length=n_sub)[0]
+        st = check_cfl(st)
         return st, record(st), acc
 
     if settings.checkpoint is not False:

@@ -224,7 +224,7 @@ def test_loss_in_pressure_continuity_and_mass_conservation_every_step(convention
     previous step."""
     model = lesion_model(convention=convention)
     lay = _layout(model.network.topology, *_lesion_sites(model))
-    step, init, _, dt, begin, _, _ = _make_step(model, SET, lay)
+    step, init, _, dt, begin, _, _, _ = _make_step(model, SET, lay)
     st0 = init()
     ctx = begin(st0)
 

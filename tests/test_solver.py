@@ -115,7 +115,7 @@ def test_junction_mass_conservation_every_step():
     model = small_model()
     s = SolverSettings(steps_per_period=2048, samples_per_period=128, block_samples=16)
     lay = _layout(model.network.topology)
-    step, init, _, _, begin, _, _ = _make_step(model, s, lay)
+    step, init, _, _, begin, _, _, _ = _make_step(model, s, lay)
     st0 = init()
     ctx = begin(st0)
 
@@ -141,7 +141,7 @@ def test_total_volume_balance():
     model = small_model()
     s = SolverSettings(steps_per_period=2048, samples_per_period=128, block_samples=16)
     lay = _layout(model.network.topology)
-    step, init, _, dt, begin, _, _ = _make_step(model, s, lay)
+    step, init, _, dt, begin, _, _, _ = _make_step(model, s, lay)
     st0 = init()
     ctx = begin(st0)
     h = np.asarray(model.grid_spacing())[lay.node_vessel]
@@ -359,6 +359,34 @@ def test_inflow_resample_spline_converges_and_keeps_samples():
         coarse.resample(3)
 
 # ------------------------------------------------------------------ run-time status
+
+
+def test_courant_number_growing_during_the_run_is_flagged():
+    """The Courant number rises with pressure and flow during a run; with the limit
+    set between its value at rest (the pre-trace check) and the run's maximum the run
+    stops with CFL_VIOLATED on a finite state, and max_cfl is the same with and without
+    the limit up to the failing sample."""
+    from cte_jax.solver import check_model, initial_wave_speed
+
+    m = small_model()
+    free = simulate(m, settings=FAST)
+    assert int(free.status) == Status.OK
+    h = np.asarray(m.grid_spacing())
+    dt = m.inflow.period / FAST.steps_per_period
+    at_rest = float(np.max(np.asarray(initial_wave_speed(m)) * dt / h))
+    peak = float(free.stats.max_cfl)
+    assert peak > 1.02 * at_rest
+    limit = 0.5 * (at_rest + peak)
+    s = FAST.replace(cfl_max=limit)
+    check_model(m, s)  # at rest it passes
+    sol = simulate(m, settings=s)
+    assert int(sol.status) == Status.CFL_VIOLATED
+    step = int(sol.stats.failed_step)
+    assert 0 < step < FAST.fixed_periods * FAST.steps_per_period
+    assert step % FAST.steps_per_sample == 0  # checked at the end of each sample
+    assert limit < float(sol.stats.max_cfl) <= peak
+    for leaf in (sol.p, sol.q, sol.area):
+        assert np.all(np.isfinite(np.asarray(leaf)))
 
 
 def test_diverging_member_is_flagged_others_unaffected():
