@@ -135,7 +135,10 @@ else:
     lungs = default_lung_points()
     pre_settings = SolverSettings(steps_per_period=steps, max_periods=20)
     settings = SolverSettings(steps_per_period=steps, fixed_periods=2)
-    chunk, search_dir = 8, OUT / "bpa_search"
+    from cte_jax.commands.bpa import default_chunk
+
+    # one treatment per CPU device (a wider batch costs more than it saves on a CPU)
+    chunk, search_dir = default_chunk(jax.devices()), OUT / "bpa_search"
 n, k = len(lesions), 3
 labels = base.topology.labels
 print(f"case d: {cm.model.n_vessels} vessels, {n} lesions "

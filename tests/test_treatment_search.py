@@ -478,3 +478,15 @@ def test_treatment_api_is_documented():
     for name in tr.__all__:
         homes = [m.__name__ for m in modules if name in m.__all__ or getattr(tr, name) is m]
         assert homes, f"{name} is exported by cte_jax.treatment but by no documented module"
+
+
+def test_bpa_command_default_chunk_is_one_treatment_per_cpu_device():
+    from types import SimpleNamespace
+
+    from cte_jax.commands.bpa import default_chunk
+
+    cpu = [SimpleNamespace(platform="cpu")] * 2
+    gpu = [SimpleNamespace(platform="gpu")] * 4
+    assert default_chunk(cpu) == 2
+    assert default_chunk(cpu[:1]) == 1
+    assert default_chunk(gpu) == 32

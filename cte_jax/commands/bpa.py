@@ -33,7 +33,7 @@ from ._common import CommandError, print_json, to_jsonable
 
 NAME = "bpa"
 HELP = "virtual balloon pulmonary angioplasty: rank all k-lesion treatments of case d"
-EXAMPLE = "cte-jax bpa --scenario d --k 3 --chunk 8 --out bpa_d/"
+EXAMPLE = "cte-jax bpa --scenario d --k 3 --fixed-periods 2 --out bpa_d/"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -48,8 +48,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--k", type=int, default=3, help="lesions treated per treatment (default 3)")
     p.add_argument("--combos", metavar="FILE",
                    help="CSV of treatments (0-based lesion indices per row) instead of all k-subsets")
-    p.add_argument("--chunk", type=int, default=8,
-                   help="treatments per batched chunk (memory; default 8)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="treatments per batched chunk (default: one per device on the CPU — "
+                   "XLA's CPU kernels gain nothing from a wider batch, measured 15 %% faster "
+                   "than 4 per device — and 8 per device on an accelerator)")
     p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
                    help="split the CPU into N JAX devices and shard each chunk over them "
                    "(default 0: one per core; 1: a single device). Ignored on GPU/TPU")
@@ -70,6 +72,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-resume", action="store_true", help="start the search over")
     p.add_argument("--out", metavar="DIR", required=True, help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+
+
+def default_chunk(devices) -> int:
+    """Treatments per chunk when `--chunk` is not given: one per device on the CPU, 8 per
+    device on an accelerator.
+
+    On the CPU a vmapped batch gains nothing per member (XLA runs the small kernels
+    of one member at full speed already; wider batches also run every lesion Newton
+    loop until its slowest member converges): reference network, case d, two CPU
+    devices, 1.53 / 1.69 / 1.80 s per treatment with 1 / 2 / 4 per device.
+    """
+    devices = list(devices)
+    return len(devices) * (1 if devices[0].platform == "cpu" else 8)
 
 
 def _use_cpu_devices(n: int) -> int:
@@ -142,9 +157,13 @@ def run(args: argparse.Namespace) -> int:
     from .simulate import _steps
     from .sweep import _base
 
-    if args.chunk < 1:
+    if args.chunk is not None and args.chunk < 1:
         raise CommandError(f"--chunk must be ≥ 1, got {args.chunk}")
     _use_cpu_devices(args.cpu_devices)
+    if args.chunk is None:
+        import jax
+
+        args.chunk = default_chunk(jax.devices())
     t_start = time.perf_counter()
     base, lesions, inflow, conv = _base(args)
     n = len(lesions)
