@@ -743,7 +743,7 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
     def check_cfl(st: _State) -> _State:
         """Courant number (|u| + c)Δt/h of the state, checked once per sample.
 
-        Evaluated every step it was ~9 % of the step (three square roots and a
+        Evaluated every step it was ~5 % of the step (three square roots and a
         division per node); the CFL instability of Lax–Wendroff grows over many
         steps, so a violation is still caught, at the end of the sample in which
         it starts, on a state that is finite with A > 0 (that is checked every step).
