@@ -138,9 +138,13 @@ class WebLoss(eqx.Module):
 
 
 def area_of_pressure(p, a0, ehr):
-    """A(p) = A0 (1 + 3p/(4 Eh/r0))² and dA/dp (eq. 7 inverted), p elastic (dyn/cm²)."""
-    s = 1.0 + 0.75 * p / ehr
-    return a0 * s * s, a0 * 1.5 * s / ehr
+    """A(p) = A0 (1 + 3p/(4 Eh/r0))² and dA/dp (eq. 7 inverted), p elastic (dyn/cm²).
+
+    Multiplies by 1/(Eh/r0), a loop invariant that XLA hoists out of the time loop.
+    """
+    r_ehr = 1.0 / ehr
+    s = 1.0 + 0.75 * p * r_ehr
+    return a0 * s * s, 1.5 * a0 * r_ehr * s
 
 
 def _branches(p, ph, *, q_old, a_old, q_half, a_half, r2_half, s_half, theta, s, a0, ehr,
@@ -152,18 +156,12 @@ def _branches(p, ph, *, q_old, a_old, q_half, a_half, r2_half, s_half, theta, s,
     of the time loop): at ~300 junction branches solved 4–7 times per step, the
     divisions of the direct form cost more than the Lax–Wendroff interior.
     """
-    r_ehr = 1.0 / ehr
     r_st = 1.0 / (s * theta)
     r_sa0 = 1.0 / jnp.sqrt(a0)
-    # A(p) = A0 (1 + 3p/(4 Eh/r0))², dA/dp = (3/2)(A0/(Eh/r0)) (1 + …) (eq. 7 inverted).
-    sp = 1.0 + 0.75 * p * r_ehr
-    a1 = a0 * sp * sp
-    da1 = 1.5 * a0 * r_ehr * sp
+    a1, da1 = area_of_pressure(p, a0, ehr)
     qg = q_half - (a1 - a_old) * r_st
     dqg = -da1 * r_st
-    sh = 1.0 + 0.75 * ph * r_ehr
-    ahh = a0 * sh * sh
-    dahh = 1.5 * a0 * r_ehr * sh
+    ahh, dahh = area_of_pressure(ph, a0, ehr)
     ag = 2.0 * ahh - a_half
     dag = 2.0 * dahh
     sq_ag = jnp.sqrt(ag)
