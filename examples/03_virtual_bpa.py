@@ -24,11 +24,13 @@
 #
 # **Size switch.** `full` (default): the built-in 197-vessel network, case d with its
 # 20 default lesions, all C(20, 3) = 1140 treatments at the reference Δt = T/16384,
-# each warm-started and run for two periods (which agree with the convergence loop to
-# 1.3e-3 mmHg, benchmarks/README.md "Virtual BPA search"), sharded over one JAX CPU
-# device per core. Expected cost: **about an hour on a 2-core CPU** (the same search
-# on the 237-vessel reference network: see benchmarks/README.md); far less on an
-# accelerator. The search writes resumable chunks to `$CTE_JAX_EXAMPLE_OUT/bpa_search/`:
+# each warm-started and run for two periods, sharded over one JAX CPU device per
+# core. Two periods read mPAP ≈ 0.19 mmHg above the converged value on this network,
+# nearly the same offset for every treatment (on the reference network: 1.3e-3 mmHg;
+# benchmarks/README.md "Virtual BPA search"): the ranking holds, but near-ties under
+# ~0.04 mmHg are not resolved (`fixed_periods=6` resolves them, at 3× the cost).
+# Measured cost: **28 min on a 2-core CPU** (45 min with another notebook running);
+# far less on an accelerator. The search writes resumable chunks to `$CTE_JAX_EXAMPLE_OUT/bpa_search/`:
 # interrupted, the notebook continues where it stopped.
 # `CTE_JAX_EXAMPLE_SIZE=small` (the tests, well under 2 min): the 15-vessel synthetic
 # network of tests/test_bpa_physics.py with 3D end points and synthetic lung tissue

@@ -269,6 +269,9 @@ for row, (name, fields) in enumerate(items_run.items()):
         unit = {"mpa_mean": "ΔmPAP (mmHg)", "lpa_split": "ΔLPA flow fraction",
                 "r_mpa": "ΔR_MPA"}[key]  # fmt: skip
         ax.set_xlabel(unit)
+        # LPA-split changes can be ~1e-4: an offset/scientific axis keeps the ticks legible.
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 3))
+        ax.xaxis.set_major_locator(plt.MaxNLocator(5))
         ax.set_title(f"{name}: {unit}", fontsize="medium")
 fig.tight_layout()
 fig.savefig(OUT / "conventions_items.png", dpi=100)
