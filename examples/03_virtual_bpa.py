@@ -30,8 +30,8 @@
 # benchmarks/README.md "Virtual BPA search"): the ranking holds, but near-ties under
 # ~0.04 mmHg are not resolved (`fixed_periods=6` resolves them, at 3× the cost).
 # Measured cost: **28 min on a 2-core CPU** (45 min with another notebook running);
-# far less on an accelerator. The search writes resumable chunks to `$CTE_JAX_EXAMPLE_OUT/bpa_search/`:
-# interrupted, the notebook continues where it stopped.
+# far less on an accelerator. The search writes resumable chunks to
+# `$CTE_JAX_EXAMPLE_OUT/bpa_search/`: interrupted, the notebook continues where it stopped.
 # `CTE_JAX_EXAMPLE_SIZE=small` (the tests, well under 2 min): the 15-vessel synthetic
 # network of tests/test_bpa_physics.py with 3D end points and synthetic lung tissue
 # added, 5 lesions → C(5, 3) = 10 treatments, Δt = T/4096, the untreated runs through
