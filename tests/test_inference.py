@@ -177,6 +177,32 @@ def test_repeated_fits_reuse_compilation():
     assert traces["n"] - first == 1
 
 
+def test_dense_and_linearized_step_jacobians_take_the_same_steps():
+    data = noisy(5)
+    dense = fit(residual, THETA0, bounds=(LOWER, UPPER), args=data)
+    lin = fit(residual, THETA0, bounds=(LOWER, UPPER), args=data, step_jacobian="linearize")
+    assert dense.converged and lin.converged
+    assert dense.num_steps == lin.num_steps
+    np.testing.assert_allclose(dense.theta, lin.theta, rtol=1e-9)
+    np.testing.assert_allclose(dense.standard_errors, lin.standard_errors, rtol=1e-7)
+    # Stopped after the same few steps, the iterates agree as well (not only the optimum).
+    d3 = fit(residual, THETA0, bounds=(LOWER, UPPER), args=data, max_steps=3)
+    l3 = fit(residual, THETA0, bounds=(LOWER, UPPER), args=data, max_steps=3,
+             step_jacobian="linearize")
+    np.testing.assert_allclose(d3.theta, l3.theta, rtol=1e-9)
+    assert not np.allclose(d3.theta, dense.theta, rtol=1e-6)
+    with pytest.raises(ValueError, match="step_jacobian"):
+        fit(residual, THETA0, bounds=(LOWER, UPPER), args=data, step_jacobian="bwd")
+
+
+def test_verbose_logs_every_step_from_inside_the_loop(capfd):
+    r = fit(residual, THETA0, bounds=(LOWER, UPPER), args=noisy(0), max_steps=3, verbose=True)
+    out = capfd.readouterr().out
+    lines = [ln for ln in out.splitlines() if ln.startswith("Step: ")]
+    assert len(lines) == r.num_steps == 3
+    assert all("Loss on this step" in ln for ln in lines)
+
+
 def test_active_bound_is_respected_and_flagged():
     upper = UPPER.copy()
     upper[2] = 1.5  # true C = 2 lies outside

@@ -340,6 +340,42 @@ class FitResult:
 # ----------------------------------------------------------------------------- fitting
 
 
+def _dense_jvp_residual(
+    f: Callable[[Array, Any], Array], u: Array, ctx: Any
+) -> Array:
+    """f(u, ctx) with a JVP rule in u that materialises ∂f/∂u by p forward tangents.
+
+    optimistix linearises the residual once per Levenberg–Marquardt evaluation
+    (`jax.linearize`) and applies the linear map column by column in its QR solves.
+    For a time-stepped model that linearisation stores the tangent residuals of
+    every time step (memory ∝ steps × state, 7.5 GB for a T/16384, six-period run of
+    the built-in network) and every application replays it. Here the JVP rule
+    computes r and the m × p Jacobian J in one forward-mode pass and returns J u̇:
+    under `jax.linearize` J is primal (known) data, so the stored linearisation is J
+    itself and each application a matrix product. `ctx` (data, the bound
+    transform) is passed explicitly rather than closed over, since the solver traces
+    the residual under its own transformations; it is not differentiated.
+    """
+    dyn, static = eqx.partition(ctx, eqx.is_array)
+
+    @jax.custom_jvp
+    def g(v: Array, d: Any) -> Array:
+        return f(v, eqx.combine(d, static))
+
+    @g.defjvp
+    def g_jvp(primals: tuple[Array, Any], tangents: tuple[Array, Any]) -> tuple[Array, Array]:
+        (v, d), (dv, _) = primals, tangents
+
+        def both(w: Array) -> tuple[Array, Array]:
+            r = f(w, eqx.combine(d, static))
+            return r, r
+
+        J, r = jax.jacfwd(both, has_aux=True)(v)
+        return r, J @ dv
+
+    return g(u, dyn)
+
+
 @eqx.filter_jit
 def _solve(
     residual_fn: ResidualFn,
@@ -349,11 +385,19 @@ def _solve(
     rtol: float,
     atol: float,
     max_steps: int,
+    step_jacobian: str,
+    verbose: bool,
 ) -> tuple[Array, Any, Array]:
-    def fn(u, a):
-        return jnp.ravel(residual_fn(transform.to_theta(u), a))
+    def r_of(u, ctx):
+        tr, a = ctx
+        return jnp.ravel(residual_fn(tr.to_theta(u), a))
 
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    def fn(u, a):
+        if step_jacobian == "dense":
+            return _dense_jvp_residual(r_of, u, (transform, a))
+        return r_of(u, (transform, a))
+
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
     sol = optx.least_squares(fn, solver, u0, args, max_steps=max_steps, throw=False)
     return sol.value, sol.result, sol.stats["num_steps"]
 
@@ -381,6 +425,8 @@ def fit(
     max_steps: int = 256,
     jacobian: Literal["fwd", "rev"] = "fwd",
     rcond: float = 1e-10,
+    step_jacobian: Literal["dense", "linearize"] = "dense",
+    verbose: bool = False,
 ) -> FitResult:
     """Bounded nonlinear least squares with Gauss–Newton (Laplace) uncertainty.
 
@@ -405,6 +451,16 @@ def fit(
         jacobian: Jacobian for the covariance by forward (`"fwd"`, p JVPs: the
             right choice for few parameters) or reverse mode (`"rev"`, m VJPs).
         rcond: Relative cut-off of singular values of J (columns scaled to unit norm) in the pseudo-inverse.
+        step_jacobian: How each Levenberg–Marquardt evaluation differentiates r:
+            `"dense"` (default) computes the m × p Jacobian by p batched
+            forward-mode tangents alongside r, so memory is that of one forward
+            run and the solver's linear algebra works on J; `"linearize"` is
+            optimistix's own `jax.linearize`, which stores the linearisation of the
+            whole computation (for a time-stepped model memory grows with the
+            number of steps; each application of J replays it). Both give the same
+            steps up to rounding.
+        verbose: Print optimistix's per-step log (step, accepted steps, loss, step
+            size, iterate u) from inside the jitted loop, to follow a long fit.
 
     Returns:
         A [`FitResult`][cte_jax.treatment.inference.FitResult]. A fit that did not
@@ -427,9 +483,14 @@ def fit(
         raise ValueError(f"residuals are not finite at theta0 (entries {bad} …)")
     if jacobian not in ("fwd", "rev"):
         raise ValueError(f"jacobian must be 'fwd' or 'rev', got {jacobian!r}")
+    if step_jacobian not in ("dense", "linearize"):
+        raise ValueError(
+            f"step_jacobian must be 'dense' or 'linearize', got {step_jacobian!r}"
+        )
     u0 = transform.to_unconstrained(th0)
     u, result, steps = _solve(
-        residual_fn, transform, u0, args, float(rtol), float(atol), int(max_steps)
+        residual_fn, transform, u0, args, float(rtol), float(atol), int(max_steps),
+        step_jacobian, bool(verbose),
     )
     converged = bool(result == optx.RESULTS.successful)
     message = "" if converged else optx.RESULTS[result]
