@@ -1,8 +1,9 @@
 # %% [markdown]
 # # Parameter inference with uncertainty
 #
-# Fit the terminal impedance Z_trm of the unobstructed outlet trees and one ring
-# severity to synthetic measurements — mean, systolic and
+# Fit one ring severity and, on the small network, the terminal impedance Z_trm of
+# the unobstructed outlet trees (on the built-in network the large-artery stiffness
+# k3) to synthetic measurements — mean, systolic and
 # diastolic MPA pressure, the MPA waveform and the LPA/RPA flow split — made by the
 # model at known values with noise; report the Gauss–Newton/Laplace uncertainty.
 #
@@ -47,16 +48,28 @@ else:
     cm = scenario("d", steps_per_period=steps)
     settings = SolverSettings(steps_per_period=steps, samples_per_period=256, fixed_periods=6)
 
-ps = case_parameters(cm, ("severity", "z_trm"), steps_per_period=steps)
+ps = case_parameters(cm, ("severity", "k_la", "z_trm"), steps_per_period=steps)
 # Z_trm of the trees below the lesions is left at its value: behind case d's
 # obstructions MPA data barely see it (a fit including it on the small network gave
 # 7.7e7 ± 4.0e10 against a true 5e9 and did not converge in 64 steps).
-names = ["severity[0]", "z_trm[other]"]
-idx = select_parameters(ps, names)
 # On the small network Z_trm ≲ 1e9 g cm⁻⁴ s⁻¹ (the case's nominal 1e8) barely reaches the
-# MPA (×2 moves mPAP by ~0.01 mmHg): it is fitted around 1e10 there, where it is identifiable.
-start = ps.theta0[idx] if not SMALL else np.array([ps.theta0[idx[0]], 1e10])
-truth = start * np.array([0.9, 2.0])
+# MPA (×2 moves mPAP by ~0.01 mmHg): it is fitted around 1e10 there, where it is
+# identifiable. On the built-in network it is not identifiable at 1e8 either (the
+# Laplace SE of Z_trm[other] alone is 0.8 × its value; a fit of severity[0] and it
+# ran 64 steps to 5.5e6 ± 6.4e8): the full size fits the large-artery stiffness k3
+# instead (SE 0.16 % of its value).
+if SMALL:
+    names = ["severity[0]", "z_trm[other]"]
+    idx = select_parameters(ps, names)
+    start = np.array([ps.theta0[idx[0]], 1e10])
+    truth = start * np.array([0.9, 2.0])
+    lower, upper = np.array([0.0, 1e5]), np.array([0.99, 1e12])
+else:
+    names = ["severity[0]", "k3_la"]
+    idx = select_parameters(ps, names)
+    start = ps.theta0[idx]
+    truth = start * np.array([0.9, 1.2])
+    lower, upper = np.array([0.0, 0.0]), np.array([0.99, np.inf])
 
 # %% [markdown]
 # ## Synthetic measurements
@@ -75,9 +88,8 @@ print({k: float(np.mean(v[0])) for k, v in measurements.items()})
 
 # %%
 residual, targets, _ = make_fit_problem(prob, idx, measurements)
-lower = np.array([0.0, 1e5])
-upper = np.array([0.99, 1e12])
-res = fit(residual, start, bounds=(lower, upper), scale_covariance=False, max_steps=64)
+res = fit(residual, start, bounds=(lower, upper), scale_covariance=False, max_steps=64,
+          verbose=not SMALL)
 print(res.summary(names))
 z = (res.theta - truth) / res.standard_errors
 for nm, tr, est, se, zz in zip(names, truth, res.theta, res.standard_errors, z):
