@@ -68,7 +68,10 @@ else:
     names = ["severity[0]", "k3_la"]
     idx = select_parameters(ps, names)
     start = ps.theta0[idx]
-    truth = start * np.array([0.9, 1.2])
+    # A ring at 0.81 moves MPA data far less than at 0.9 (the Young–Tsai loss grows
+    # like (A0/A_s − 1)²): a fit to data made at 0.81 drifted at nearly constant loss
+    # and converged only linearly. The true severity is taken above θ₀ instead.
+    truth = start * np.array([1.03, 1.2])
     lower, upper = np.array([0.0, 0.0]), np.array([0.99, np.inf])
 
 # %% [markdown]
