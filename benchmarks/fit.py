@@ -1,10 +1,10 @@
 """Benchmark: Levenberg–Marquardt steps of `fit` with the dense vs the linearised step Jacobian.
 
 The problem of notebook 05 (`examples/05_inference.py`): case d of the built-in
-network (or `--small`, the notebook's 9-vessel network), θ = (severity[0],
-z_trm[other]), synthetic MPA data (mean, systolic, diastolic pressure, the waveform,
-the LPA/RPA split) made at θ_true = θ₀ × (0.9, 2) without noise, the fit started
-at θ₀. Each configuration runs in its own subprocess so that its peak resident
+network, θ = (severity[0], k3), truth θ₀ × (1.03, 1.2) (or `--small`, the
+notebook's 9-vessel network, θ = (severity[0], z_trm[other]) around 1e10, truth
+× (0.9, 2)); synthetic MPA data (mean, systolic, diastolic pressure, the waveform,
+the LPA/RPA split) made at the truth without noise, the fit started at θ₀. Each configuration runs in its own subprocess so that its peak resident
 memory is its own:
 
 - `dense`: `fit(…, step_jacobian="dense")` — each evaluation computes r and the
@@ -80,17 +80,24 @@ def _part(opts) -> dict:
     from cte_jax.treatment.inference import BoundTransform, _solve
 
     cm, settings, where = _problem(opts)
-    ps = case_parameters(cm, ("severity", "z_trm"), steps_per_period=opts.steps)
-    idx = select_parameters(ps, ["severity[0]", "z_trm[other]"])
-    start = ps.theta0[idx] if not opts.small else np.array([ps.theta0[idx[0]], 1e10])
-    truth = start * np.array([0.9, 2.0])
+    ps = case_parameters(cm, ("severity", "k_la", "z_trm"), steps_per_period=opts.steps)
+    if opts.small:  # the notebook's choices per size
+        idx = select_parameters(ps, ["severity[0]", "z_trm[other]"])
+        start = np.array([ps.theta0[idx[0]], 1e10])
+        truth = start * np.array([0.9, 2.0])
+        lower, upper = np.array([0.0, 1e5]), np.array([0.99, 1e12])
+    else:
+        idx = select_parameters(ps, ["severity[0]", "k3_la"])
+        start = ps.theta0[idx]
+        truth = start * np.array([1.03, 1.2])
+        lower, upper = np.array([0.0, 0.0]), np.array([0.99, np.inf])
     prob = SensitivityProblem(ps, settings)
     _, _, predictions = make_fit_problem(prob, idx, {"mpap": (0.0, 1.0)})
     pred = {k: np.asarray(v) for k, v in jax.jit(predictions)(jnp.asarray(truth)).items()}
     sigma = {"mpap": 0.3, "p_sys": 0.5, "p_dia": 0.5, "p_mpa": 0.5, "lpa_fraction": 0.005}
     residual, targets, _ = make_fit_problem(
         prob, idx, {k: (pred[k], s) for k, s in sigma.items()})
-    transform = BoundTransform.from_bounds(np.array([0.0, 1e5]), np.array([0.99, 1e12]), start)
+    transform = BoundTransform.from_bounds(lower, upper, start)
     u0 = transform.to_unconstrained(jnp.asarray(start))
     call = (residual, transform, u0, None, 1e-10, 1e-10, opts.max_steps, opts.part, False)
     t0 = time.perf_counter()
