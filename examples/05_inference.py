@@ -91,8 +91,13 @@ print({k: float(np.mean(v[0])) for k, v in measurements.items()})
 
 # %%
 residual, targets, _ = make_fit_problem(prob, idx, measurements)
+# Tolerances 1e-8: optimistix stops when every whitened residual changes by less than
+# atol + rtol·|r_i|, and at fit's default 1e-10 that is the residuals' round-off floor
+# (Newton solves over six periods of steps): at full size the iterate settled to 1e-9
+# after five steps, then steps were rejected without terminating. A change of 1e-8 is
+# 1e-8 of a measurement SD, and the standard errors are ~1e-2 relative.
 res = fit(residual, start, bounds=(lower, upper), scale_covariance=False, max_steps=64,
-          verbose=not SMALL)
+          rtol=1e-8, atol=1e-8, verbose=not SMALL)
 print(res.summary(names))
 z = (res.theta - truth) / res.standard_errors
 for nm, tr, est, se, zz in zip(names, truth, res.theta, res.standard_errors, z):

@@ -445,8 +445,13 @@ def fit(
         scale: Scales s of the one-sided/unbounded transforms (default from θ₀).
         scale_covariance: Scale (JᵀJ)⁻¹ by the residual variance ‖r‖²/(m − p)
             (True) or take s² = 1 (False: residuals whitened by known σ).
-        rtol: Relative tolerance of the Levenberg–Marquardt termination.
-        atol: Absolute tolerance of the termination.
+        rtol: Relative tolerance of the Levenberg–Marquardt termination
+            (optimistix's Cauchy test: every parameter and every residual change
+            below atol + rtol·|value|).
+        atol: Absolute tolerance of the termination. For residuals from a
+            time-stepped simulation take ~1e-8: the default 1e-10 can sit at their
+            round-off floor, so the solve stalls without terminating (notebook 05's
+            full size, measured).
         max_steps: Maximum Levenberg–Marquardt steps.
         jacobian: Jacobian for the covariance by forward (`"fwd"`, p JVPs: the
             right choice for few parameters) or reverse mode (`"rev"`, m VJPs).
