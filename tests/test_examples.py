@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 
 EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("[0-9][0-9]_*.py"))
-# Reverse-mode compiles through the solver take minutes on a 2-core machine (04, 05);
-# 06 compiles and runs ~15 models of the built-in network (~4 min): the slow suite.
-SLOW = {"04_gradients_and_selection", "05_inference", "06_consistent_vs_reference"}
+# Each takes 1.5–6 min on a 2-core machine (reverse-mode compiles in 04 and 05, ~15
+# models in 06): the slow suite, which CI runs as its second command (.ci/run).
+SLOW = {p.stem for p in EXAMPLES}
 SKIP_MARKER = "CTE_JAX_EXAMPLE_SKIP:"
 
 

@@ -346,9 +346,11 @@ def test_grad_of_mpa_and_ffr_wrt_every_lesion_matches_central_differences():
     assert jac[1, 1] < 0  # the ring's own FFR falls with its severity
 
 
+# Four compiles of a lesion model's Jacobian (~2.5 min each on 2 cores): CI runs it.
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "convention",
-    [CONSISTENT, pytest.param(COLEBANK2021, marks=pytest.mark.slow)],
+    [CONSISTENT, COLEBANK2021],
     ids=["consistent", "colebank2021"],
 )
 def test_implicit_newton_derivative_equals_unrolled_and_jvp_equals_vjp(convention):

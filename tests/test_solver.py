@@ -254,7 +254,10 @@ def test_grad_matches_central_differences():
         assert abs(float(g[i]) - float(fd)) <= 1e-4 * abs(float(fd)), (i, g[i], fd)
 
 
-@pytest.mark.parametrize("outlet", ["windkessel", "fast_tree"])
+# fast_tree: ~1.5 min of reverse-mode compiles on 2 cores (CI runs it, .ci/run).
+@pytest.mark.parametrize(
+    "outlet", ["windkessel", pytest.param("fast_tree", marks=pytest.mark.slow)]
+)
 def test_checkpoint_modes_give_the_same_gradient(outlet):
     """Two-level, sample-only and no rematerialisation differ in memory and time only
     (the fast tree outlet: its harmonic DFT is summed outside the checkpointed samples
