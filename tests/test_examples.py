@@ -19,9 +19,6 @@ from pathlib import Path
 import pytest
 
 EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples").glob("[0-9][0-9]_*.py"))
-# Each takes 1.5–6 min on a 2-core machine (reverse-mode compiles in 04 and 05, ~15
-# models in 06): the slow suite, which CI runs as its second command (.ci/run).
-SLOW = {p.stem for p in EXAMPLES}
 SKIP_MARKER = "CTE_JAX_EXAMPLE_SKIP:"
 
 
@@ -32,11 +29,10 @@ def _run(path: Path, tmp_path: Path, **env_extra: str) -> subprocess.CompletedPr
                           text=True, timeout=1800, check=False, cwd=tmp_path)  # fmt: skip
 
 
-@pytest.mark.parametrize(
-    "path",
-    [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW else p for p in EXAMPLES],
-    ids=lambda p: p.stem,
-)
+# Each takes 1.5–6 min on a 2-core machine (reverse-mode compiles in 04 and 05, ~15
+# models in 06): the slow suite, which CI runs as its second command (.ci/run).
+@pytest.mark.slow
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_example_runs_at_small_size(path, tmp_path):
     proc = _run(path, tmp_path)
     assert proc.returncode == 0, proc.stderr[-4000:]
