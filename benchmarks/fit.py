@@ -1,11 +1,13 @@
 """Benchmark: Levenberg–Marquardt steps of `fit` with the dense vs the linearised step Jacobian.
 
-The problem of notebook 05 (`examples/05_inference.py`): case d of the built-in
+The problem of notebook 05 (`examples/05_inference.py`, whose per-size choices of
+θ, truth and bounds `_part` repeats: keep the two in step): case d of the built-in
 network, θ = (severity[0], k3), truth θ₀ × (1.03, 1.2) (or `--small`, the
 notebook's 9-vessel network, θ = (severity[0], z_trm[other]) around 1e10, truth
 × (0.9, 2)); synthetic MPA data (mean, systolic, diastolic pressure, the waveform,
-the LPA/RPA split) made at the truth without noise, the fit started at θ₀. Each configuration runs in its own subprocess so that its peak resident
-memory is its own:
+the LPA/RPA split) made at the truth without noise, the fit started at θ₀. Each
+configuration runs in its own subprocess so that its peak resident memory is its
+own:
 
 - `dense`: `fit(…, step_jacobian="dense")` — each evaluation computes r and the
   m × p Jacobian in one forward-mode pass (p batched tangents);
