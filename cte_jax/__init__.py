@@ -10,7 +10,24 @@ in double precision.
 
 from __future__ import annotations
 
-import jax
+import os as _os
+import sys as _sys
+
+if _sys.argv and _os.path.basename(_sys.argv[0]) in ("cte-jax", "cte-jax.exe"):
+    # The command line: Ctrl-C while the package imports (seconds) ends with one line,
+    # not an import traceback; nothing has been written yet. `cte_jax.cli.main` puts
+    # Python's own handler back before any work starts.
+    import signal as _signal
+
+    def _interrupted_while_starting(signum, frame):  # noqa: ARG001
+        _sys.stderr.write("cte-jax: interrupted while starting; nothing was written\n")
+        _sys.stderr.flush()
+        _os._exit(130)
+
+    _signal.signal(_signal.SIGINT, _interrupted_while_starting)
+    _signal.signal(_signal.SIGTERM, _interrupted_while_starting)
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

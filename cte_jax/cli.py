@@ -1,15 +1,22 @@
 """The `cte-jax` command line.
 
 Run `cte-jax --help` for the list of commands; each command's `--help` shows an
-example. Errors exit with status 1 (2 for usage errors) and one line on stderr.
+example. Errors exit with status 1 (2 for usage errors) and one line on stderr;
+Ctrl-C (SIGINT) and SIGTERM exit with status 130 and one line, leaving no partial
+output (a resumable command keeps what it finished and says so).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+import warnings
+import zipfile
+from collections.abc import Iterator, Sequence
 
 from .commands._common import CommandError
 
@@ -36,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=epilog,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"cte-jax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for m in mods:
         p = sub.add_parser(
@@ -49,18 +59,77 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+EXIT_INTERRUPTED = 130
+"""Exit status after SIGINT or SIGTERM (128 + SIGINT, the shell's convention)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that cleanup runs as for Ctrl-C."""
+
+
+def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise Terminated()
+
+
+def _one_line_warning(message, category, filename, lineno, line=None):  # noqa: ARG001
+    return f"warning: {message}\n"
+
+
+@contextlib.contextmanager
+def _cli_environment() -> Iterator[None]:
+    """SIGTERM as an interrupt and warnings as one line, restored afterwards."""
+    main_thread = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
+    old_fmt = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning
+    try:
+        yield
+    finally:
+        warnings.formatwarning = old_fmt
+        if main_thread:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+def _end_startup_handler() -> None:
+    """Give Ctrl-C back to Python (KeyboardInterrupt, cleanup) after the import phase."""
+    import cte_jax
+
+    startup = getattr(cte_jax, "_interrupted_while_starting", None)
+    if threading.current_thread() is not threading.main_thread() or startup is None:
+        return
+    if signal.getsignal(signal.SIGINT) is startup:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `cte-jax`; returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    _end_startup_handler()
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print("cte-jax: interrupted; nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    try:
-        return int(args._run(args) or 0)
-    except (CommandError, ValueError, OSError) as exc:
-        print(f"cte-jax {args.command}: error: {exc}", file=sys.stderr)
-        return 1
+    name = f"cte-jax {args.command}"
+    with _cli_environment():
+        try:
+            return int(args._run(args) or 0)
+        except KeyboardInterrupt:
+            mod = _load(args.command)
+            how = ("rerun the same command to resume" if getattr(mod, "RESUMABLE", False)
+                   else "nothing was written")
+            print(f"{name}: interrupted; {how}", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except (CommandError, ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            print(f"{name}: error: {_one_line(exc)}", file=sys.stderr)
+            return 1
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 if __name__ == "__main__":  # pragma: no cover

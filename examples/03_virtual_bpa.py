@@ -65,7 +65,7 @@ from cte_jax.commands.bpa import _figures as bpa_figures
 from cte_jax.inflow import parametric_inflow
 from cte_jax.network import Network
 from cte_jax.scenarios import Lesion
-from cte_jax.solver import SolverSettings, simulate
+from cte_jax.solver import SolverSettings
 from cte_jax.treatment import (
     bpa,
     combination_weights,
@@ -242,15 +242,16 @@ plt.close(fig)
 
 # %% [markdown]
 # ## Check: the batch against one treated run
-# The best treatment simulated on its own: the treated model built from its weight
-# row, the untreated state rescaled to it, one jitted `simulate`, and the metrics
-# computed from that solution by the case-model functions. It must agree with its row
-# of the batch to round-off.
+# The best treatment simulated on its own with `bpa.treatment_solution`, the batch
+# member's own computation (the treated model built from its weight row, the untreated
+# state rescaled to it, `simulate`) jitted unbatched, and the metrics computed from that
+# solution by the case-model functions. It must agree with its row of the batch to
+# round-off.
 
 # %%
-post_m = bpa.treated_model(plan, jnp.asarray(weights[b]))
-post = jax.jit(lambda m, s: simulate(m, settings=settings, initial=s))(
-    post_m, bpa.rescale_state(plan, post_m, pre.final_state))
+post_m, post = jax.jit(lambda p, w, s0: bpa.treatment_solution(p, w, settings, initial=s0))(
+    plan, jnp.asarray(weights[b]), pre.final_state)
+assert int(post.status) == 0
 d_mpap = abs(float(mpa_mean_mmhg(post_m, post)) - float(res.metrics["mpap"][b]))
 d_ffr = np.abs(np.asarray(lesion_ffr(post_m, post)) - np.asarray(res.metrics["ffr"][b])).max()
 print(f"treatment {b} alone vs in the batch: |ΔmPAP| = {d_mpap:.2e} mmHg, max |ΔFFR| = {d_ffr:.2e}")

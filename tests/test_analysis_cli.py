@@ -353,6 +353,173 @@ def test_report_writes_its_files(runs, tmp_path, capsys):
     assert code == 1 and "--labels gives 2 names for 1 runs" in capsys.readouterr()[1]
 
 
+# ------------------------------------------------------------------ failed runs
+# A failed run's arrays are the solver's frozen state at the failing step: every summary,
+# table and figure built from one says it failed and draws or tabulates nothing of it
+# (issue 20). The failure is forced by wrapping the solver (status NON_FINITE at a
+# known step), so the tests do not depend on where a too-large dt happens to fail.
+
+
+def _failing_simulate(mp: pytest.MonkeyPatch, code: int = 2, step: int = 1234) -> None:
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    import cte_jax.solver as solver
+
+    real = solver.simulate
+
+    def failing(model, *, settings=None, initial=None):
+        sol = real(model, settings=settings, initial=initial)
+        return eqx.tree_at(lambda s: (s.status, s.stats.failed_step), sol,
+                           (jnp.asarray(code, sol.status.dtype),
+                            jnp.asarray(step, sol.stats.failed_step.dtype)))  # fmt: skip
+
+    mp.setattr(solver, "simulate", failing)
+
+
+@pytest.fixture(scope="module")
+def failed_run(tmp_path_factory) -> tuple[Path, int, str]:
+    """(run dir, exit code, stderr) of `simulate --figures` of the tiny case, forced to fail."""
+    base = tmp_path_factory.mktemp("failed_run")
+    case = make_case(base / "a")
+    out = base / "failed"
+    err = __import__("io").StringIO()
+    with pytest.MonkeyPatch.context() as mp:
+        _failing_simulate(mp)
+        mp.setattr(sys, "stderr", err)
+        code = run_cli("simulate", "--network", str(case), "--inflow",
+                       str(case.parent.parent / "inflow.dat"), "--dt", repr(DT), "--figures",
+                       "--out", str(out))  # fmt: skip
+    return out, code, err.getvalue()
+
+
+def _capture_figures(monkeypatch) -> dict:
+    """{file name: figure} of every figure saved from now on."""
+    from matplotlib.figure import Figure
+
+    saved = {}
+    orig = Figure.savefig
+
+    def savefig(self, fname, *a, **k):
+        saved[Path(str(fname)).name] = self
+        return orig(self, fname, *a, **k)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    return saved
+
+
+def test_simulate_reports_a_failed_run_as_failed(failed_run, runs, capsys):
+    out, code, err = failed_run
+    assert code == 1 and err.count("\n") == 1, err
+    assert "error: the run FAILED (status non_finite) at step 1234 (period 1)" in err
+    assert "--dt" in err and str(out) in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["ok"] is False and s["status"] == "non_finite"
+    assert s["failure"] == {"status": "non_finite", "failed_step": 1234, "failed_period": 1}
+    for key in ("mpa_mean_mmHg", "mpa_systolic_mmHg", "flow_fraction_lpa"):
+        assert s[key] is None, key
+    for key in ("reflection", "wss_mean_dyn_cm2", "terminal_flow_fractions", "figures"):
+        assert key not in s, key
+    assert any("the run failed" in n for n in s["analysis_notes"])
+    assert any("figures skipped" in n for n in s["analysis_notes"])
+    assert not (out / "figures").exists() and not (out / "pressure_flow.png").exists()
+    assert (out / "waveforms.npz").is_file()  # the frozen state, kept for diagnosis
+    ok = json.loads((runs["a"] / "summary.json").read_text())
+    assert ok["ok"] is True and ok["status"] == "ok" and "failure" not in ok
+    # a failed run is no --baseline
+    case = runs["a"].parent / "a" / "inputs" / "tiny"
+    code = run_cli("simulate", "--network", str(case), "--inflow",
+                   str(case.parent.parent / "inflow.dat"), "--baseline", str(out))  # fmt: skip
+    _, err = capsys.readouterr()
+    assert code == 1 and "FAILED (status non_finite)" in err and err.count("\n") == 1
+
+
+def test_report_shows_a_failed_run_as_failed(failed_run, runs, tmp_path, capsys, monkeypatch):
+    saved = _capture_figures(monkeypatch)
+    rep = tmp_path / "report"
+    code = run_cli("report", str(runs["a"]), str(failed_run[0]), "--out", str(rep),
+                   "--labels", "base,broken")  # fmt: skip
+    printed = capsys.readouterr()[0]
+    assert code == 0 and "broken FAILED (status non_finite)" in printed
+    with (rep / "metrics.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["ok"] for r in rows] == ["True", "False"]
+    assert rows[1]["status"] == "non_finite"
+    for key in ("mpa_mean_mmHg", "reflection_mpa", "wss_mpa_dyn_cm2", "kl_vs_first"):
+        assert rows[0][key] != "" and rows[1][key] == "", key
+    md = (rep / "metrics.md").read_text()
+    assert "**FAILED** (non_finite)" in md
+    notes = json.loads((rep / "report.json").read_text())["notes"]
+    assert any("broken FAILED" in n and "not drawn" in n for n in notes)
+    # drawn: the OK run only, the failed one named as not drawn
+    pfw = saved["pressure_flow_wss.png"]
+    labels = {ln.get_label() for ax in pfw.axes for ln in ax.get_lines()}
+    assert "broken" not in labels and "not drawn: broken FAILED" in pfw.get_suptitle()
+    wia = saved["wia.png"]
+    rows_axes = [ax for ax in wia.axes if "broken" in ax.get_title(loc="left")]
+    assert rows_axes and "FAILED" in rows_axes[0].get_title(loc="left")
+    assert all(not ax.get_lines() for ax in wia.axes[3:])  # the failed run's row is empty
+    perf = saved["perfusion.png"]  # the OK run has tissue; the failed one is left out
+    texts = [ax.get_title() for ax in perf.axes]
+    texts += [t.get_text() for ax in perf.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
+    assert any("base" in t for t in texts) and not any("broken" in t for t in texts)
+    # only failed runs: no overlay figure, a note, still a table
+    code = run_cli("report", str(failed_run[0]), "--out", str(tmp_path / "r2"))
+    assert code == 0 and not (tmp_path / "r2" / "pressure_flow_wss.png").exists()
+    assert "no run is OK" in capsys.readouterr()[0]
+
+
+def test_sweep_does_not_draw_or_tabulate_failed_members(tmp_path, capsys, monkeypatch):
+    """The sweep's outputs for a batch with one failed member (the batch itself faked:
+    the command's handling is what is tested; lesion_sweep has its own tests)."""
+    import types
+
+    import jax.numpy as jnp
+
+    import cte_jax.case_model as case_model
+
+    def fake_sweep(model, values, *, kind, settings=None, on_trace=None):
+        if on_trace is not None:
+            on_trace(1)
+        v = jnp.asarray(values, dtype=float)
+        return case_model.SweepResult(
+            values=v, mpa_mean_mmhg=20.0 + jnp.arange(v.size, dtype=float),
+            ffr=jnp.full((v.size, 2), 0.5), status=jnp.asarray([0, 2, 0], dtype=jnp.int32),
+            periods=jnp.full(v.size, 3, dtype=jnp.int32), lesion_index=(0, 1),
+        )  # fmt: skip
+
+    monkeypatch.setattr(case_model, "lesion_sweep", fake_sweep)
+    monkeypatch.setattr(case_model, "scenario", lambda *a, **k: types.SimpleNamespace(model=None))
+    saved = _capture_figures(monkeypatch)
+    case = make_case(tmp_path / "c", tissue=False)
+    les = tmp_path / "lesions.csv"
+    les.write_text("type,vessel,value\nring,1,0.9\nring,2,0.8\n")
+    out = tmp_path / "sweep"
+    code = run_cli("sweep", "--network", str(case), "--inflow",
+                   str(case.parent.parent / "inflow.dat"), "--lesions", str(les), "--only",
+                   "ring", "--severities", "0,0.5,0.9", "--out", str(out))  # fmt: skip
+    stdout, err = capsys.readouterr()
+    assert code == 1 and "1 member(s) FAILED" in err and "ring 0.5 (non_finite)" in err
+    assert "mPAP 20.00 → 22.00 mmHg" in stdout  # the ends that gave results
+    s = json.loads((out / "summary.json").read_text())["sweeps"]["ring"]
+    assert s["ok"] == [True, False, True] and s["n_failed"] == 1
+    assert s["mpa_mean_mmHg"] == [20.0, None, 22.0] and s["ffr_mean"][1] is None
+    with (out / "sweep_ring.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows[1]["status"] == "non_finite" and rows[1]["mpa_mean_mmHg"] == ""
+    assert rows[1]["ffr_lesion_0"] == "" and rows[0]["ffr_lesion_0"] == "0.5"
+    fig = saved["sweep.png"]
+    top, bottom = fig.axes[0], fig.axes[1]
+    y = top.get_lines()[0].get_ydata()
+    assert np.isnan(y[1]) and y[0] == 20.0
+    assert "1 FAILED (non_finite)" in top.get_title()
+    failed_marks = [ln for ln in top.get_lines() if ln.get_label() == "FAILED"]
+    assert failed_marks and list(failed_marks[0].get_xdata()) == [1]
+    boxes = [ln for ln in bottom.get_lines()
+             if ln.get_label() != "FAILED" and len(ln.get_xdata())]  # fmt: skip
+    assert {round(float(np.mean(ln.get_xdata()))) for ln in boxes} == {0, 2}
+
+
 # ------------------------------------------------------------------ reference (slow)
 
 

@@ -298,9 +298,178 @@ def test_cli_search_resumes_to_the_same_csv(tmp_path):
     assert summary["best"]["mpap"]["mpap"] <= min(summary["baseline"]["mpap"] + 1e-9, 1e9)
     for f in ("lesions.png", "mpa_pressure.png", "wia.png"):
         assert (out / "figures" / f).stat().st_size > 0
+    # the figures' post-treatment run is the search's member of the best treatment (issue 20)
+    fig = summary["figures"]
+    assert summary["figures_note"] is None and fig["ok"] and fig["status"] == "ok"
+    assert fig["treatment"] == summary["best"]["score"]["treatment"]
+    assert fig["mpap"] == pytest.approx(fig["search_mpap"], abs=1e-9)
+    assert fig["max_abs_diff_vs_search"] <= 1e-9
     chunks = sorted((out / "chunks").glob("chunk_*.npz"))
     assert len(chunks) == 2
     chunks[0].unlink()
     assert _cli(argv) == 0
     assert (out / "bpa_results.csv").read_text() == csv1
     assert not list(out.glob(".*tmp*"))
+
+
+# ----------------------------------------------------------------------------- one truth
+# The figure run of `cte-jax bpa` and every member of the search are one computation,
+# `treatment_solution` (treated model, warm start rescaled to it, simulate). Before,
+# the figure run warm-started the treated model from the untreated state without the
+# rescaling, failed (NON_FINITE on the built-in network) and was drawn as "post-BPA"
+# (issue 20): these tests run a warm-started treatment both ways.
+
+WARM = SolverSettings(steps_per_period=STEPS, fixed_periods=1)
+
+
+@pytest.fixture(scope="module")
+def pre(plan):
+    return bpa.pre_treatment_state(plan, SETTINGS)
+
+
+def _single_vs_search(plan, settings, initial, weights, *, chunk_size, perfusion=None,
+                      rtol=1e-10):
+    """Every metric and the status of each treatment, single (jit of treatment_solution)
+    vs. its `run_search` member (vmapped make_batch_metrics, chunked, last chunk padded)."""
+    from cte_jax.treatment import run_search
+
+    fn = bpa.make_batch_metrics(plan, settings, initial=initial, perfusion=perfusion)
+    res = run_search(fn, np.asarray(weights, dtype=float), chunk_size=chunk_size,
+                     out_dir=None, progress=False)  # fmt: skip
+    one = jax.jit(lambda p, w, s0: bpa.treatment_solution(p, w, settings, initial=s0))
+    worst = 0.0
+    for b, w in enumerate(weights):
+        m, sol = one(plan, jnp.asarray(w, dtype=float), initial)
+        got = bpa.solution_metrics(plan, m, sol, perfusion=perfusion)
+        assert int(got["status"]) == int(res.status[b]) == 0, b
+        assert bool(res.ok[b])
+        assert set(got) == set(res.metrics) | {"status"}
+        for k, v in res.metrics.items():
+            x, y = np.asarray(got[k]), np.asarray(v[b])
+            np.testing.assert_allclose(x, y, rtol=rtol, atol=0, err_msg=f"row {b}: {k}")
+            if np.issubdtype(x.dtype, np.floating):
+                worst = max(worst, float(np.max(np.abs(x - y) / np.maximum(np.abs(y), 1e-300))))
+    return res, worst
+
+
+def test_single_treatment_solution_equals_its_search_member(plan, pre):
+    """Warm-started, 3 treatments in chunks of 2 (the last padded), every metric."""
+    weights = [[1, 1, 1, 0], [0, 1, 0, 1], [1, 0, 1, 1]]
+    res, worst = _single_vs_search(plan, WARM, pre.final_state, weights, chunk_size=2)
+    assert worst <= 1e-10
+    assert len(set(np.round(res.metrics["mpap"], 8))) == 3  # the treatments differ
+
+
+def test_treatment_metrics_is_solution_metrics_of_treatment_solution(plan, pre):
+    """The same traced program: treatment_metrics adds nothing to treatment_solution."""
+    w = jnp.asarray([1.0, 0.0, 1.0, 0.0])
+    a = jax.make_jaxpr(lambda w: bpa.treatment_metrics(plan, w, WARM, initial=pre.final_state))(w)
+    b = jax.make_jaxpr(lambda w: bpa.solution_metrics(
+        plan, *bpa.treatment_solution(plan, w, WARM, initial=pre.final_state)))(w)
+    assert str(a) == str(b)
+
+
+def _failed(sol, code=2):
+    """`sol` as the solver reports a failed run (status NON_FINITE, arrays frozen)."""
+    return eqx.tree_at(lambda s: s.status, sol, jnp.asarray(code, dtype=sol.status.dtype))
+
+
+def _capture_figures(monkeypatch):
+    """{file name: figure} of every figure saved (the figures stay inspectable)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    saved = {}
+    orig = Figure.savefig
+
+    def savefig(self, fname, *a, **k):
+        saved[getattr(fname, "name", str(fname))] = self
+        return orig(self, fname, *a, **k)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    return saved
+
+
+@pytest.mark.parametrize("failed", [False, True])
+def test_bpa_figures_do_not_draw_a_failed_post_run(tmp_path, monkeypatch, cm, plan, pre, failed):
+    from cte_jax.commands import bpa as cmd
+
+    w = jnp.asarray([1.0, 1.0, 0.0, 0.0])
+    post_m = bpa.treated_model(plan, w)
+    post = _failed(pre) if failed else pre  # pre's arrays stand in for a post run here
+    saved = _capture_figures(monkeypatch)
+    cmd._figures(tmp_path, plan, pre, post, post_m, {0, 1}, cm, None, None, None, None)
+    assert {"lesions.png", "mpa_pressure.png", "wia.png"} <= set(saved)
+    ax = saved["mpa_pressure.png"].axes[0]
+    labels = [ln.get_label() for ln in ax.get_lines()]
+    wia = saved["wia.png"]
+    wia_labels = {ln.get_label() for a in wia.axes for ln in a.get_lines()}
+    if failed:
+        assert labels == ["pre-BPA"]
+        assert "FAILED (status non_finite)" in ax.get_title()
+        assert "FAILED (status non_finite)" in wia.get_suptitle()
+        assert not any("post" in lab for lab in wia_labels)
+    else:
+        assert labels == ["pre-BPA", "post-BPA"] and "FAILED" not in ax.get_title()
+        assert any("post-BPA" in lab for lab in wia_labels)
+    assert (tmp_path / "figures" / "mpa_pressure.png").stat().st_size > 0
+
+
+def test_bpa_figure_run_check_flags_a_failed_or_different_run(plan, pre):
+    from cte_jax.commands import bpa as cmd
+
+    row = {k: np.asarray(v)[None] for k, v in
+           bpa.solution_metrics(plan, plan.model, pre).items() if k != "status"}  # fmt: skip
+    entry, note = cmd._figure_run_check(pre, 0, row, 0, plan, plan.model, None)
+    assert entry["ok"] and entry["status"] == "ok" and note is None
+    assert entry["max_abs_diff_vs_search"] == 0.0
+    entry, note = cmd._figure_run_check(_failed(pre), 0, row, 0, plan, plan.model, None)
+    assert not entry["ok"] and entry["status"] == "non_finite" and entry["mpap"] is None
+    assert "FAILED (status non_finite)" in note and "not drawn" in note
+    other = dict(row, mpap=row["mpap"] + 1e-3)
+    entry, note = cmd._figure_run_check(pre, 0, other, 0, plan, plan.model, None)
+    assert entry["ok"] and "differs from its search row" in note
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("network", ["builtin", "reference"])
+def test_single_equals_search_member_on_full_networks(request, network):
+    """Built-in and reference networks, case d, as `cte-jax bpa --fixed-periods 2` builds
+    them (sweep._base, the KL baseline included), dt = T/16384 (T/8192 violates the CFL
+    condition in case d): 3 warm-started treatments single vs. batched (chunks of 2),
+    every metric and the status."""
+    import argparse
+
+    from cte_jax.case_model import scenario
+    from cte_jax.commands import bpa as cmd
+    from cte_jax.commands.simulate import _steps
+    from cte_jax.commands.sweep import _base
+
+    args = argparse.Namespace(network=None, inflow=None, lesions=None, convention=None,
+                              dt=None)  # fmt: skip
+    if network == "reference":
+        d = request.getfixturevalue("colebank_dir")
+        args.network, args.inflow = str(d / "inputs" / "normotensive"), str(d / "inputs" / "QIN.dat")
+    base, lesions, inflow, conv = _base(args)
+    steps = _steps(args, inflow.period)
+    cm = scenario("d", base, lesions, inflow=inflow, steps_per_period=steps, convention=conv,
+                  outlet_kind="fast")  # fmt: skip
+    plan = bpa.make_plan(cm)
+    warm_up = SolverSettings(steps_per_period=steps, fixed_periods=3)
+    pre = bpa.pre_treatment_state(plan, warm_up)
+    assert int(pre.status) == 0
+    geo, lungs = cmd._tissue(args, base)
+    perfusion, normo = bpa.normotensive_baseline(cm, lungs, base_network=geo, settings=warm_up)
+    assert int(normo.status) == 0
+    n = len(lesions)
+    weights = np.zeros((3, n))
+    for b, row in enumerate(([0, 1, 2], [3, n // 2, n - 1], [1, 4, 9])):
+        weights[b, row] = 1.0
+    settings = SolverSettings(steps_per_period=steps, fixed_periods=2)
+    res, worst = _single_vs_search(plan, settings, pre.final_state, weights, chunk_size=2,
+                                   perfusion=perfusion, rtol=1e-9)  # fmt: skip
+    assert "kl" in res.metrics and np.all(res.metrics["mpap"] < float(
+        bpa.solution_metrics(plan, plan.model, pre)["mpap"]))  # treating lowers mPAP
+    print(f"{network}: largest relative single/search difference {worst:.2e}")

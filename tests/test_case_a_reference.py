@@ -26,6 +26,7 @@ from cte_jax.solver import SolverSettings, Status, simulate
 from cte_jax.units import MMHG
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_reference_case_a_fast_outlet(colebank_dir, reference_dir):
     ref_dir = reference_dir / "case_a"
     for p in (colebank_dir / "inputs" / "normotensive", colebank_dir / "lesions.csv", ref_dir):

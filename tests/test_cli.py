@@ -9,7 +9,6 @@ import sys
 import pytest
 
 from cte_jax.cli import main
-from cte_jax.commands._common import atomic_output_dir
 
 
 def run_cli(capsys, *argv):
@@ -69,20 +68,6 @@ def test_errors_are_one_line_and_nonzero(capsys, tmp_path):
     assert code == 1 and "non-positive radius" in err and err.count("\n") == 1
     assert not (tmp_path / "o").exists()
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".o")] == []
-
-
-def test_atomic_output_dir_keeps_old_result_on_failure(tmp_path):
-    out = tmp_path / "o"
-    with atomic_output_dir(out) as d:
-        (d / "a.txt").write_text("first")
-    with pytest.raises(RuntimeError), atomic_output_dir(out) as d:
-        (d / "a.txt").write_text("partial")
-        raise RuntimeError("boom")
-    assert (out / "a.txt").read_text() == "first"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
-    with atomic_output_dir(out) as d:
-        (d / "b.txt").write_text("second")
-    assert sorted(p.name for p in out.iterdir()) == ["b.txt"]
 
 
 def test_tree_json_keys(capsys):

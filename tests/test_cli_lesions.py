@@ -27,6 +27,7 @@ def run_cli(capsys, *argv):
     return code, out, err
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_simulate_scenario_a_builtin(capsys, tmp_path):
     out = tmp_path / "a"
     code, _, err = run_cli(capsys, "simulate", "--scenario", "a", *COARSE, "--out", str(out))

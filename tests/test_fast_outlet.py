@@ -257,6 +257,7 @@ def test_fast_steady_state_matches_exact_small_network(convention, tol_corrected
         assert abs(pure[:, 1, 0].mean() - pe[:, 1, 0].mean()) < 1e-3
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_grad_through_fast_outlet_matches_central_differences():
     """d(mean MPA mid pressure)/d(k3^la, log Z_trm, k3^sa, radius of vessel 1) through
     the fast outlet (poles fixed from a fit at the nominal parameters, residues and
@@ -295,6 +296,7 @@ def test_grad_through_fast_outlet_matches_central_differences():
         assert abs(float(g[i]) - float(fd)) <= 1e-4 * abs(float(fd)), (i, g[i], fd)
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_vmap_over_terminal_impedance_matches_loop():
     """A batch over Z_trm (fast outlet refitted per member with shared poles) equals
     the members run one by one."""

@@ -298,6 +298,7 @@ def test_robust_over_severity_and_permeability_one_batch():
     assert len(traces) == 2  # one per convention (static), not per member or batch
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_vmap_over_severities_equals_loop_and_sweep_compiles_once():
     """lesion_sweep (one jit(vmap)) equals single runs; a second sweep with other values
     reuses the compiled batch; mPAP non-decreasing in ring severity."""
@@ -321,6 +322,7 @@ def test_vmap_over_severities_equals_loop_and_sweep_compiles_once():
         lesion_sweep(model, [0.01], kind="web", settings=s)
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_grad_of_mpa_and_ffr_wrt_every_lesion_matches_central_differences():
     """d(mean MPA pressure) and d(FFR of the ring at vessel 6) w.r.t. both ring
     severities (lengths follow the 0.25·severity·L rule) and log K_perm of the web."""

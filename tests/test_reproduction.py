@@ -27,6 +27,7 @@ def _load():
     return mod
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_reproduction_page_small(colebank_dir, reference_dir):
     for p in (colebank_dir / "inputs" / "normotensive", colebank_dir / "lung_points.csv",
               reference_dir / "case_a"):  # fmt: skip

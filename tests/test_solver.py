@@ -73,6 +73,7 @@ def _single_vessel_mid_pressure(ppc: int, steps: int) -> np.ndarray:
     return np.asarray(sol.p[:, 1, 0])
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_lax_wendroff_second_order():
     """Error of the midpoint pressure halves twice per refinement (slope ≥ 1.8)."""
     levels = [(4, 256), (8, 512), (16, 1024), (32, 2048)]  # (1/h, steps): CFL ≈ 0.44
@@ -204,6 +205,7 @@ def _batched(models):
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *models)
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_vmap_equals_loop_and_compiles_once():
     models = [
         small_model(r_scale=s, kla=StiffnessLaw(2.5e6, -15.0, k3))
@@ -254,9 +256,11 @@ def test_grad_matches_central_differences():
         assert abs(float(g[i]) - float(fd)) <= 1e-4 * abs(float(fd)), (i, g[i], fd)
 
 
-# fast_tree: ~1.5 min of reverse-mode compiles on 2 cores (CI runs it, .ci/run).
+# ~1.5 min (fast_tree) and ~40 s (windkessel) of reverse-mode compiles on 2 cores;
+# CI's slow command runs both (.ci/run).
 @pytest.mark.parametrize(
-    "outlet", ["windkessel", pytest.param("fast_tree", marks=pytest.mark.slow)]
+    "outlet", [pytest.param("windkessel", marks=pytest.mark.slow),
+               pytest.param("fast_tree", marks=pytest.mark.slow)]
 )
 def test_checkpoint_modes_give_the_same_gradient(outlet):
     """Two-level, sample-only and no rematerialisation differ in memory and time only

@@ -60,6 +60,7 @@ def _run_and_compare(colebank_dir: Path, reference_dir: Path, kind: str, tight: 
     assert max(d_frac) < 1e-4 and l2 < 1e-4
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_reference_normotensive_fast_outlet(colebank_dir, reference_dir):
     """Fast (pole–residue) outlet, dt = T/16384, reference convention (default suite;
     ~1–1.5 min on 2 cores: ~20 s trees and fits, ~8 s compile, 8 periods)."""

@@ -120,10 +120,17 @@ def load_baseline(run_dir: str | os.PathLike) -> Baseline:
         raise ValueError(f"baseline {d}: not a directory (expected a `cte-jax simulate --out` dir)")
     npz = d / "analysis.npz"
     if npz.exists():
-        with np.load(npz) as z:
-            if "terminal_flow_ml_s" not in z:
-                raise ValueError(f"{npz}: no terminal_flow_ml_s array")
-            get = {k: np.asarray(z[k]) for k in z.files}
+        import zipfile
+
+        try:
+            with np.load(npz, allow_pickle=False) as z:
+                if "terminal_flow_ml_s" not in z:
+                    raise ValueError(f"{npz}: no terminal_flow_ml_s array")
+                get = {k: np.asarray(z[k]) for k in z.files}
+        except EOFError:
+            raise ValueError(f"{npz}: empty file (a damaged run)") from None
+        except zipfile.BadZipFile as exc:
+            raise ValueError(f"{npz}: damaged or truncated ({exc})") from None
         return Baseline(
             terminal_flow=get["terminal_flow_ml_s"].astype(np.float64),
             counts=get.get("tissue_counts"),

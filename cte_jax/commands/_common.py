@@ -1,14 +1,14 @@
-"""Helpers shared by the sub-commands: atomic output directories, JSON output."""
+"""Helpers shared by the sub-commands: the one-line error, JSON output.
+
+Output directories (the `--out` rule) are in `cte_jax.commands._output`.
+"""
 
 from __future__ import annotations
 
-import contextlib
+import argparse
 import json
-import os
-import shutil
+import math
 import sys
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,34 +17,6 @@ import numpy as np
 
 class CommandError(Exception):
     """An error to report as one line on stderr with a non-zero exit status."""
-
-
-@contextlib.contextmanager
-def atomic_output_dir(out: str | os.PathLike | None) -> Iterator[Path | None]:
-    """Write into a temporary sibling directory, then rename it to `out`.
-
-    Nothing half-written is left behind: on an exception the temporary directory is
-    removed and an existing `out` is untouched. On success an existing `out` is
-    replaced as a whole.
-    """
-    if out is None:
-        yield None
-        return
-    out = Path(out).resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        os.replace(out, old)
-    os.replace(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -67,3 +39,25 @@ def write_json(path: Path, data: Any) -> None:
 def print_json(data: Any) -> None:
     """Print `data` as JSON on stdout."""
     sys.stdout.write(json.dumps(to_jsonable(data), indent=2) + "\n")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer ≥ 1 (checked while parsing, before any work)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (checked while parsing, before any work)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value

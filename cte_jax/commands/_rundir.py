@@ -110,9 +110,18 @@ def check_analysis_arguments(args: argparse.Namespace) -> Any:
     if not getattr(args, "baseline", None):
         return None
     try:
-        return load_baseline(args.baseline)
+        baseline = load_baseline(args.baseline)
     except ValueError as exc:
         raise CommandError(f"--baseline: {exc}") from None
+    # A failed run's flows are its frozen state: a KL against them would read as a result.
+    try:
+        summary = json.loads((Path(args.baseline) / "summary.json").read_text())
+    except (OSError, ValueError):
+        summary = None  # the baseline reader above has judged the files it needs
+    failed = summary_failure(summary)
+    if failed is not None:
+        raise CommandError(f"--baseline {args.baseline}: that run {failed}; give an OK run")
+    return baseline
 
 
 def prepare_analysis(args: argparse.Namespace, model: Any) -> AnalysisContext:
@@ -386,6 +395,43 @@ def save_run_data(out: Path, rd: RunData) -> None:
         rd.summary.setdefault("analysis_notes", []).append(f"network/ not written ({exc})")
 
 
+def read_json_file(path: Path) -> Any:
+    """A run's JSON file, or a one-line CommandError naming it (missing, empty, corrupt)."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise CommandError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    try:
+        return json.loads(text)
+    except ValueError as exc:
+        what = "empty" if not text.strip() else f"not valid JSON ({exc})"
+        raise CommandError(f"{path}: {what}; the run is damaged, rerun it") from None
+
+
+def read_npz_file(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Every array of a run's `.npz` file, or a one-line CommandError naming the file.
+
+    Empty, truncated or foreign files (EOFError, BadZipFile, a missing array) are
+    reported as damaged, never as a traceback.
+    """
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not hasattr(z, "files"):
+                raise ValueError("not an .npz archive")
+            missing = [k for k in required if k not in z.files]
+            if missing:
+                raise ValueError(f"no {', '.join(missing)} array")
+            return {k: np.asarray(z[k]) for k in z.files}
+    except OSError as exc:
+        raise CommandError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except EOFError:
+        raise CommandError(f"{path}: empty file; the run is damaged, rerun it") from None
+    except (zipfile.BadZipFile, ValueError, KeyError) as exc:
+        raise CommandError(f"{path}: damaged or truncated ({exc}); rerun the run") from None
+
+
 def load_run(run_dir: str | Path, label: str | None = None) -> RunData:
     """Read a `cte-jax simulate --out` directory back.
 
@@ -404,18 +450,16 @@ def load_run(run_dir: str | Path, label: str | None = None) -> RunData:
             f"{d}: not a complete run directory (missing {', '.join(missing)}); "
             "rerun `cte-jax simulate --out`"
         )
-    try:
-        summary = json.loads((d / "summary.json").read_text())
-        with np.load(d / "waveforms.npz") as w:
-            t, p, q, a = (np.asarray(w[k]) for k in ("t_s", "p_mmHg", "q_ml_s", "A_cm2"))
-        with np.load(d / "model.npz") as z:
-            m = {k: np.asarray(z[k]) for k in z.files}
-        an: dict[str, np.ndarray] = {}
-        if (d / "analysis.npz").is_file():
-            with np.load(d / "analysis.npz") as z:
-                an = {k: np.asarray(z[k]) for k in z.files}
-    except (ValueError, KeyError, OSError) as exc:
-        raise CommandError(f"{d}: unreadable run files ({exc})") from None
+    summary = read_json_file(d / "summary.json")
+    if not isinstance(summary, dict):
+        raise CommandError(f"{d / 'summary.json'}: not a JSON object; rerun `cte-jax simulate`")
+    w = read_npz_file(d / "waveforms.npz", ("t_s", "p_mmHg", "q_ml_s", "A_cm2"))
+    t, p, q, a = (w[k] for k in ("t_s", "p_mmHg", "q_ml_s", "A_cm2"))
+    m = read_npz_file(d / "model.npz", ("daughters", "length_cm", "radius_cm", "terminals",
+                                        "labels", "points_per_cm", "convention"))
+    an: dict[str, np.ndarray] = {}
+    if (d / "analysis.npz").is_file():
+        an = read_npz_file(d / "analysis.npz", ())
     daughters = [tuple(int(x) for x in row if x >= 0) for row in m["daughters"]]
     cl = None
     if "centerline_points_cm" in m:
@@ -494,6 +538,50 @@ def schematic_network(network: Any) -> Any:
 
 
 # ----------------------------------------------------------------------------- figures
+
+
+def status_name(status: Any) -> str:
+    """Lower-case name of a solver status (`"ok"`, `"non_finite"`, …).
+
+    Accepts a `cte_jax.solver.Status` code (int or 0-d array) or a name as
+    `summary.json` stores it; an unknown code reads `"status_<code>"`, a missing one
+    `"unknown"`.
+    """
+    from ..solver import Status
+
+    if status is None:
+        return "unknown"
+    if isinstance(status, str):
+        return status.lower()
+    code = int(np.asarray(status))
+    try:
+        return Status(code).name.lower()
+    except ValueError:
+        return f"status_{code}"
+
+
+def failure_label(status: Any) -> str | None:
+    """None for an OK run, else `"FAILED (status non_finite)"` for titles and tables.
+
+    A failed run's arrays are the solver's frozen state at the failing step, not a
+    result: every figure, table and summary built from a run checks this first.
+    """
+    name = status_name(status)
+    return None if name == "ok" else f"FAILED (status {name})"
+
+
+def summary_failure(summary: Any) -> str | None:
+    """`failure_label` of a run's `summary.json` contents (a dict).
+
+    None for an OK run, and for a summary that records no status (runs written
+    before it was recorded); `"ok": false` wins over a status that reads OK.
+    """
+    if not isinstance(summary, dict):
+        return None
+    status = summary.get("status") or "ok"
+    if summary.get("ok") is False and status_name(status) == "ok":
+        status = "failed"
+    return failure_label(status)
 
 
 def run_wia(rd: RunData, vessel: int):

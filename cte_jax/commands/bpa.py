@@ -14,6 +14,9 @@ progress bar). Writes into `--out`:
 - `figures/` (Fig. 9 style, for the best treatment by score): `lesions.png` (treated
   lesions red, untreated cyan), `perfusion.png` (pre/post maps and PDFs with the
   normotensive one), `mpa_pressure.png`, `wia.png` (MPA/LPA/RPA, pre solid, post dotted).
+  The post-treatment run is the search's own computation of that treatment
+  (`treatment_solution`), checked against its row (`summary.json` `figures`,
+  `figures_note`); if it failed it is not drawn, and the figures say so.
 
 A search interrupted (Ctrl-C, a crash) and started again with the same arguments
 continues with the chunks not yet written.
@@ -23,17 +26,21 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from ..conventions import CONVENTIONS
-from ._common import CommandError, print_json, to_jsonable
+from ._common import CommandError, positive_float, positive_int, print_json, to_jsonable
+from ._output import add_out_argument, check_out, claim_resumable_dir, read_marker, write_marker
 
 NAME = "bpa"
 HELP = "virtual balloon pulmonary angioplasty: rank all k-lesion treatments of case d"
 EXAMPLE = "cte-jax bpa --scenario d --k 3 --fixed-periods 2 --out bpa_d/"
+RESUMABLE = True
+"""An interrupted search continues from its chunk files when rerun."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,23 +52,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inflow", metavar="FILE", help="inflow (required with --network)")
     p.add_argument("--lesions", metavar="FILE",
                    help="lesion CSV; default: the built-in lesions or lesions.csv next to --network")
-    p.add_argument("--k", type=int, default=3, help="lesions treated per treatment (default 3)")
+    p.add_argument("--k", type=positive_int, default=3, help="lesions treated per treatment (default 3)")
     p.add_argument("--combos", metavar="FILE",
                    help="CSV of treatments (0-based lesion indices per row) instead of all k-subsets")
-    p.add_argument("--chunk", type=int, default=None,
+    p.add_argument("--chunk", type=positive_int, default=None,
                    help="treatments per batched chunk (default: one per device on the CPU — "
                    "XLA's CPU kernels gain nothing from a wider batch, measured 15 %% faster "
                    "than 4 per device — and 8 per device on an accelerator)")
     p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
                    help="split the CPU into N JAX devices and shard each chunk over them "
                    "(default 0: one per core; 1: a single device). Ignored on GPU/TPU")
-    p.add_argument("--dt", type=float, default=None,
+    p.add_argument("--dt", type=positive_float, default=None,
                    help="time step (s); default T/16384 (the reference)")
-    p.add_argument("--max-periods", type=int, default=10,
+    p.add_argument("--max-periods", type=positive_int, default=10,
                    help="cap of each treatment's warm-started convergence loop (default 10)")
-    p.add_argument("--pre-max-periods", type=int, default=20,
+    p.add_argument("--pre-max-periods", type=positive_int, default=20,
                    help="cap of the untreated (pre-treatment) run's convergence loop (default 20)")
-    p.add_argument("--fixed-periods", type=int, default=None,
+    p.add_argument("--fixed-periods", type=positive_int, default=None,
                    help="run exactly this many warm-started periods per treatment instead")
     p.add_argument("--convention", choices=sorted(CONVENTIONS), default=None,
                    help="model convention (default: colebank2021 for a reference "
@@ -69,8 +76,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--outlet-mode", choices=("interpolate", "recompute"), default="interpolate",
                    help="treated outlet trees: interpolated fits or recomputed in the batch")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
-    p.add_argument("--no-resume", action="store_true", help="start the search over")
-    p.add_argument("--out", metavar="DIR", required=True, help="output directory")
+    p.add_argument("--no-resume", action="store_true",
+                   help="start the search over (an existing run also needs --overwrite)")
+    add_out_argument(p, required=True,
+                     help="output directory; rerunning the same search there resumes it")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
 
 
@@ -113,6 +122,49 @@ def _use_cpu_devices(n: int) -> int:
     return want
 
 
+ENTRIES = ("chunks", "search.json", "bpa_results.csv", "ranking.csv", "summary.json", "figures")
+"""Everything `cte-jax bpa` may write into its `--out` directory (besides the marker)."""
+
+
+def _settings(args: argparse.Namespace, steps: int, conv: str) -> dict:
+    """What besides the treatments determines a search's results (kept in search.json)."""
+
+    def where(f):
+        return None if f is None else str(Path(f).resolve())
+
+    return {
+        "scenario": args.scenario, "network": where(args.network), "inflow": where(args.inflow),
+        "lesions": where(args.lesions), "convention": conv, "steps_per_period": int(steps),
+        "max_periods": args.max_periods, "pre_max_periods": args.pre_max_periods,
+        "fixed_periods": args.fixed_periods, "outlet_mode": args.outlet_mode,
+    }  # fmt: skip
+
+
+def _check_out(args: argparse.Namespace, planned: dict):
+    """The `--out` rule for a resumable search: the same search resumes, another needs
+    `--overwrite`, anything not a cte-jax run is refused (before any model is built)."""
+    from ..treatment.search import resumable
+
+    out = Path(args.out)
+    diff = resumable(out, planned) if out.is_dir() else None
+
+    def same(marker: dict) -> bool:
+        return marker.get("command") == NAME and diff == [] and not args.no_resume
+
+    try:
+        return check_out(out, overwrite=args.overwrite, allow_run=same)
+    except CommandError:
+        marker = read_marker(out) if out.is_dir() else None
+        if marker is None or args.overwrite or marker.get("command") != NAME:
+            raise
+        if args.no_resume:
+            raise CommandError(f"--out {args.out}: --no-resume would discard the search there; "
+                               "add --overwrite") from None
+        what = f"differs in {', '.join(diff)}" if diff else "its search.json is unreadable"
+        raise CommandError(f"--out {args.out}: holds a different bpa search ({what}); pass "
+                           "--overwrite to replace it or name another directory") from None
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(text)
@@ -143,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
 
     from ..case_model import scenario
-    from ..solver import SolverSettings, simulate
+    from ..solver import SolverSettings, Status
     from ..treatment import (
         ComboError,
         bpa,
@@ -178,6 +230,12 @@ def run(args: argparse.Namespace) -> int:
         combos = lesion_combinations(n, args.k)
     weights = combination_weights(combos, n)
     steps = _steps(args, inflow.period)
+    from ..treatment.search import planned_manifest
+
+    search_settings = _settings(args, steps, conv)
+    target = _check_out(args, planned_manifest(weights, chunk_size=args.chunk,
+                                               n_devices=len(jax.devices()),
+                                               settings=search_settings))
     try:
         cm = scenario(args.scenario, base, lesions, inflow=inflow, steps_per_period=steps,
                       convention=conv, outlet_kind="fast")
@@ -190,13 +248,16 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CommandError(f"case {args.scenario}: {exc}") from None
     if int(pre.status) != 0:
-        raise CommandError(f"the untreated case {args.scenario} failed (status {int(pre.status)}); "
-                           "try a smaller --dt")
+        raise CommandError(f"the untreated case {args.scenario} failed (status "
+                           f"{Status(int(pre.status)).name}); try a smaller --dt")
     geo, lungs = _tissue(args, base)
     perfusion, normo = None, None
     if lungs is not None:
         perfusion, normo = bpa.normotensive_baseline(cm, lungs, base_network=geo,
                                                      settings=conv_settings)
+        if int(normo.status) != 0:  # its PDF is every treatment's KL reference
+            raise CommandError(f"the normotensive baseline run failed (status "
+                               f"{Status(int(normo.status)).name}); try a smaller --dt")
     baseline = {k: np.asarray(v) for k, v in
                 bpa.solution_metrics(plan, plan.model, pre, perfusion=perfusion).items()}
     if args.fixed_periods is not None:
@@ -205,9 +266,9 @@ def run(args: argparse.Namespace) -> int:
         settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods)
     fn = bpa.make_batch_metrics(plan, settings, initial=pre.final_state, perfusion=perfusion)
     t_setup = time.perf_counter() - t_start
-    out = Path(args.out)
-    res = run_search(fn, weights, chunk_size=args.chunk, out_dir=out,
-                     resume=not args.no_resume, treatments=combos)
+    out = claim_resumable_dir(target, NAME, ENTRIES)
+    res = run_search(fn, weights, chunk_size=args.chunk, out_dir=out, resume=target.resume,
+                     treatments=combos, settings=search_settings)
     criteria = ("mpap", "r_mpa", "kl") if perfusion is not None else ("mpap", "r_mpa")
     base_vals = {c: float(baseline[c]) for c in criteria}
     rk = rank_treatments(res.metrics, base_vals, ok=res.ok, criteria=criteria)
@@ -244,12 +305,22 @@ def run(args: argparse.Namespace) -> int:
         "no lung tissue / 3D geometry for this network: KL not computed",
     }  # fmt: skip
     best = rk.best.get("score")
+    summary["figures"], summary["figures_note"] = None, None
     if not args.no_figures and best is not None:
-        post_m = bpa.treated_model(plan, jnp.asarray(weights[best]))
-        post = jax.jit(lambda m: simulate(m, settings=settings, initial=pre.final_state))(post_m)
+        # The search's own computation of the member (treatment_solution: treated model,
+        # rescaled warm start, simulate), so the treatment drawn is the treatment ranked;
+        # a re-derivation without the rescaling failed (issue 20).
+        post_m, post = jax.jit(
+            lambda p, w, s0: bpa.treatment_solution(p, w, settings, initial=s0)
+        )(plan, jnp.asarray(weights[best]), pre.final_state)
+        summary["figures"], summary["figures_note"] = _figure_run_check(
+            post, int(best), res.metrics, int(res.status[best]), plan, post_m, perfusion)
+        if summary["figures_note"] is not None:
+            print(f"cte-jax bpa: warning: {summary['figures_note']}", file=sys.stderr)
         _figures(out, plan, pre, post, post_m, set(int(x) for x in combos[best]), cm, geo,
                  lungs, perfusion, normo)
     _write_atomic(out / "summary.json", __import__("json").dumps(to_jsonable(summary), indent=1))
+    write_marker(out, NAME, entries=ENTRIES, complete=True)
     if args.json:
         print_json(summary)
     else:
@@ -263,8 +334,60 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+FIGURE_RUN_ATOL = 1e-6
+"""Largest |figure run − search row| of any metric (mmHg, –, nats) accepted silently: the
+two are one computation, compiled once unbatched and once batched (round-off only)."""
+
+
+def _figure_run_check(
+    post, best: int, search: dict[str, np.ndarray], search_status: int, plan, post_m, perfusion
+) -> tuple[dict, str | None]:
+    """Check the figure run of treatment `best` against its row of the search.
+
+    Arguments:
+        post: The figure run's solution (`treatment_solution` of the best treatment).
+        best: Its row in the search.
+        search: `SearchResult.metrics` (floating-point outputs NaN where a member failed).
+        search_status: `SearchResult.status[best]`.
+        plan, post_m, perfusion: The plan, the treated model, the KL baseline or None.
+
+    Returns:
+        (`summary["figures"]`: treatment, status, ok, mPAP of the figure run and of the
+        search (mmHg), largest metric difference; the note for `summary["figures_note"]`,
+        None when the run is OK and matches the search).
+    """
+    from ..treatment import bpa
+    from ._rundir import failure_label, status_name
+
+    got = {k: np.asarray(v) for k, v in
+           bpa.solution_metrics(plan, post_m, post, perfusion=perfusion).items()}  # fmt: skip
+    diffs = [float(np.max(np.abs(np.asarray(got[k], dtype=float) - np.asarray(v[best], float))))
+             for k, v in search.items()
+             if k in got and np.issubdtype(np.asarray(v).dtype, np.floating)]  # fmt: skip
+    entry = {
+        "treatment": best, "status": status_name(post.status), "ok": int(post.status) == 0,
+        "mpap": float(got["mpap"]), "search_mpap": float(search["mpap"][best]),
+        "search_status": status_name(search_status),
+        "max_abs_diff_vs_search": max(diffs) if diffs else None,
+    }  # fmt: skip
+    failed = failure_label(post.status)
+    if failed is not None:  # its values are the frozen state: not recorded as a result
+        entry["mpap"] = entry["max_abs_diff_vs_search"] = None
+        return entry, (f"the figure run of treatment {best} {failed}, while its search row "
+                       f"is {entry['search_status']}: post-BPA not drawn")
+    if diffs and not max(diffs) <= FIGURE_RUN_ATOL:
+        return entry, (f"the figure run of treatment {best} differs from its search row by "
+                       f"{max(diffs):.3g} (> {FIGURE_RUN_ATOL:g})")
+    return entry, None
+
+
 def _figures(out, plan, pre, post, post_m, treated, cm, geo, lungs, perfusion, normo) -> None:
-    """Fig. 9-style figures into out/figures (atomically, as a directory)."""
+    """Fig. 9-style figures into out/figures (atomically, as a directory).
+
+    `pre` must be OK (checked by `run`); a failed `post` (status ≠ 0) is not drawn: its
+    arrays are the solver's frozen state, not a treated patient. Its panels then show
+    the pre-BPA curves only, titled "post-BPA FAILED (status …)".
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -272,11 +395,13 @@ def _figures(out, plan, pre, post, post_m, treated, cm, geo, lungs, perfusion, n
 
     from ..analysis.wia import solution_wia
     from ..plots_analysis import plot_perfusion_maps, plot_wia
-    from ._common import atomic_output_dir
-    from ._rundir import schematic_network
+    from ._output import atomic_subdir
+    from ._rundir import failure_label, schematic_network
 
     case = cm.case
-    with atomic_output_dir(out / "figures") as fig_dir:
+    failed = failure_label(post.status)  # None when the post-treatment run is OK
+    note = None if failed is None else f"post-BPA {failed}: not drawn"
+    with atomic_subdir(out / "figures") as fig_dir:
         # treated lesions on the network
         net = geo if geo is not None else schematic_network(case.base_network)
         prox, dist = np.asarray(net.proximal), np.asarray(net.distal)
@@ -300,7 +425,10 @@ def _figures(out, plan, pre, post, post_m, treated, cm, geo, lungs, perfusion, n
         t = np.linspace(0, float(plan.model.inflow.period), pre.p.shape[0], endpoint=False)
         fig, ax = plt.subplots(figsize=(6, 4))
         ax.plot(t, np.asarray(pre.p_mmhg())[:, 1, root], color="red", label="pre-BPA")
-        ax.plot(t, np.asarray(post.p_mmhg())[:, 1, root], color="k", label="post-BPA")
+        if failed is None:
+            ax.plot(t, np.asarray(post.p_mmhg())[:, 1, root], color="k", label="post-BPA")
+        else:
+            ax.set_title(note, color="red")
         ax.set_xlabel("t (s)")
         ax.set_ylabel("MPA pressure (mmHg)")
         ax.legend()
@@ -313,9 +441,13 @@ def _figures(out, plan, pre, post, post_m, treated, cm, geo, lungs, perfusion, n
             names[nm] = dd
         waves = {k: solution_wia(pre, plan.model.network.area0, plan.model.ehr, vessel=v,
                                  convention=plan.model.convention) for k, v in names.items()}
-        comp = {k: solution_wia(post, post_m.network.area0, post_m.ehr, vessel=v,
-                                convention=post_m.convention) for k, v in names.items()}
+        comp = None
+        if failed is None:
+            comp = {k: solution_wia(post, post_m.network.area0, post_m.ehr, vessel=v,
+                                    convention=post_m.convention) for k, v in names.items()}
         f = plot_wia(t, waves, compare=comp, labels=("pre-BPA", "post-BPA"))
+        if failed is not None:
+            f.suptitle(f"pre-BPA only; {note}", color="red")
         f.savefig(fig_dir / "wia.png", dpi=100)
         # perfusion maps and PDFs
         if perfusion is not None and lungs is not None:
@@ -329,7 +461,9 @@ def _figures(out, plan, pre, post, post_m, treated, cm, geo, lungs, perfusion, n
             a = assign_tissue(np.asarray(lungs), terminal_end_points(geo))
             term = list(plan.terminals)
             maps, pdfs = {}, {"normotensive": np.asarray(perfusion.pdf)}
-            for name, sol in (("pre-BPA", pre), ("post-BPA", post)):
+            runs = (("pre-BPA", pre),) if failed is not None else (("pre-BPA", pre),
+                                                                    ("post-BPA", post))
+            for name, sol in runs:
                 q = np.asarray(sol.q_mean)[2, term]
                 frac = q / q.sum()
                 maps[name] = np.asarray(perfusion_map(frac, a))
@@ -337,5 +471,7 @@ def _figures(out, plan, pre, post, post_m, treated, cm, geo, lungs, perfusion, n
             stride = max(1, len(lungs) // 8000)
             f = plot_perfusion_maps(np.asarray(lungs), maps, grid=np.asarray(perfusion.grid),
                                     pdfs=pdfs, stride=stride)
+            if failed is not None:
+                f.suptitle(note, color="red")
             f.savefig(fig_dir / "perfusion.png", dpi=100)
     del normo

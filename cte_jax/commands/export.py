@@ -8,7 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from ._common import CommandError, atomic_output_dir, print_json, write_json
+from ._common import CommandError, positive_float, positive_int, print_json, write_json
+from ._output import add_out_argument, atomic_output_dir, check_out_args
 from ._rundir import RunData, load_run, schematic_network
 
 NAME = "export"
@@ -27,20 +28,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="one file with period means (p, q, A, WSS at the points; R, r0, Eh/r0 per "
         "vessel); the extension picks the format (.vtu, .vtk)",
     )  # fmt: skip
+    add_out_argument(p, option="--series", overwrite=False,
+                     help="time series: one .vtu per sample plus a ParaView .vtu.series index")
+    add_out_argument(p, option="--csv",
+                     help="waveforms.csv (long table: t, vessel, location, p, q, A, WSS) and "
+                     "vessels.csv")
     p.add_argument(
-        "--series", metavar="DIR",
-        help="time series: one .vtu per sample plus a ParaView .vtu.series index",
-    )  # fmt: skip
-    p.add_argument(
-        "--csv", metavar="DIR",
-        help="waveforms.csv (long table: t, vessel, location, p, q, A, WSS) and vessels.csv",
-    )  # fmt: skip
-    p.add_argument(
-        "--stride", type=int, default=8,
+        "--stride", type=positive_int, default=8,
         help="write every N-th time sample for --series and --csv (default 8: 128 of 1024)",
     )  # fmt: skip
     p.add_argument(
-        "--scale", type=float, default=1.0,
+        "--scale", type=positive_float, default=1.0,
         help="coordinate factor (default 1: cm; 10 for mm)",
     )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print what was written as JSON")
@@ -85,6 +83,20 @@ def vessel_table(rd: RunData) -> dict[str, np.ndarray]:
     }
 
 
+def _check_vtk_file(args: argparse.Namespace) -> None:
+    """`--vtk FILE`: an existing file is replaced only with `--overwrite`, never a directory."""
+    if not args.vtk:
+        return
+    f = Path(args.vtk)
+    if f.is_dir():
+        raise CommandError(f"--vtk {f}: is a directory; name a file")
+    if f.exists() and not args.overwrite:
+        raise CommandError(f"--vtk {f}: exists; pass --overwrite to replace it")
+    for other in (args.series, args.csv):
+        if other is not None and Path(other).resolve() in f.resolve().parents:
+            raise CommandError(f"--vtk {f}: lies inside the output directory {other}")
+
+
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
     from .. import export as E
@@ -97,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--stride must be a positive integer, got {args.stride}")
     if not args.scale > 0:
         raise CommandError(f"--scale must be positive, got {args.scale}")
+    check_out_args(args, "series", "csv")
+    _check_vtk_file(args)
     rd = load_run(args.run_dir)
     net, schematic = _geometry(rd)
     p_dyn = rd.p_mmhg * MMHG
@@ -124,7 +138,8 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError("VTK export needs meshio (pip install meshio)") from None
         written["vtk"] = str(path)
     if args.series:
-        with atomic_output_dir(args.series) as out:
+        with atomic_output_dir(args.series, command=NAME, overwrite=args.overwrite,
+                               option="--series") as out:
             index = E.write_vtk_series(
                 out, net, rd.t, p_dyn, rd.q, rd.area, wss=tau, stride=args.stride,
                 scale=args.scale, location_fractions=LOCATION_FRACTIONS,
@@ -132,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
             name = index.name
         written["series"] = str(Path(args.series) / name)
     if args.csv:
-        with atomic_output_dir(args.csv) as out:
+        with atomic_output_dir(args.csv, command=NAME, overwrite=args.overwrite,
+                               option="--csv") as out:
             E.write_waveforms_csv(
                 out / "waveforms.csv", rd.network, rd.t, p_dyn, rd.q, rd.area, wss=tau,
                 stride=args.stride,

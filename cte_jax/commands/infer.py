@@ -45,7 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import CommandError, atomic_output_dir, print_json, write_json
+from ._common import CommandError, positive_int, print_json, write_json
+from ._output import add_out_argument, atomic_output_dir, check_out_args
 from .sensitivity import add_model_arguments, build_models
 
 NAME = "infer"
@@ -96,12 +97,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", type=_names, required=True,
                    help="parameters to fit: groups (severity,k_perm,k_la,k_sa,k3_sa,z_trm,"
                    "radius) and/or names such as z_trm[downstream], severity[3]")
-    p.add_argument("--max-steps", type=int, default=64, help="Levenberg–Marquardt steps (64)")
+    p.add_argument("--max-steps", type=positive_int, default=64, help="Levenberg–Marquardt steps (64)")
     p.add_argument("--known-sigma", action="store_true",
                    help="trust the sigmas (s² = 1) instead of scaling the covariance by the "
                    "residual variance")
-    p.add_argument("--out", metavar="DIR",
-                   help="write fit.csv, covariance.csv, fit.json, fit.png")
+    add_out_argument(p, help="write fit.csv, covariance.csv, fit.json, fit.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
 
 
@@ -147,6 +147,7 @@ def make_fit_problem(prob, idx, measurements):
 
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
+    check_out_args(args)
     import jax.numpy as jnp
 
     from ..sensitivity import (
@@ -223,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
                         "residual": split[k]} for k in meas},
         "build_time_s": t_build, "fit_time_s": t_fit,
     })  # fmt: skip
-    with atomic_output_dir(args.out) as out:
+    with atomic_output_dir(args.out, command=NAME, overwrite=args.overwrite) as out:
         if out is not None:
             rows = ["parameter,estimate,standard_error,low95,high95,initial,lower,upper,at_bound"]
             for k, nm in enumerate(names):

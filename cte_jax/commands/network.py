@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 
 from ..io import read_network, write_reference_inputs
-from ._common import atomic_output_dir, print_json, write_json
+from ._common import print_json, write_json
+from ._output import add_out_argument, atomic_output_dir, check_out_args
 
 NAME = "network"
 HELP = "read, validate and summarise a network (default: the built-in one)"
@@ -20,11 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="reference case directory or openBF YAML file (default: built-in network)",
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    p.add_argument(
-        "--out",
-        metavar="DIR",
-        help="write summary.json and the network in the reference text format (atomically)",
-    )
+    add_out_argument(p, help="write summary.json and the network in the reference text format")
 
 
 def load(path: str | None):
@@ -38,9 +35,10 @@ def load(path: str | None):
 
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
+    check_out_args(args)
     net = load(args.network)
     summary = {"source": args.network or "built-in", **net.summary()}
-    with atomic_output_dir(args.out) as out:
+    with atomic_output_dir(args.out, command=NAME, overwrite=args.overwrite) as out:
         if out is not None:
             write_json(out / "summary.json", summary)
             write_reference_inputs(net, out / "network")

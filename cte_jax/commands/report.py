@@ -9,8 +9,17 @@ from typing import Any
 
 import numpy as np
 
-from ._common import CommandError, atomic_output_dir, print_json, write_json
-from ._rundir import FIGURE_DPI, MAX_MAP_POINTS, RunData, load_run, named_vessels, phase
+from ._common import CommandError, print_json, write_json
+from ._output import add_out_argument, atomic_output_dir, check_out_args
+from ._rundir import (
+    FIGURE_DPI,
+    MAX_MAP_POINTS,
+    RunData,
+    load_run,
+    named_vessels,
+    phase,
+    summary_failure,
+)
 
 NAME = "report"
 HELP = "compare simulate runs: p/q/WSS overlaid, WIA, perfusion PDFs, a metrics table"
@@ -19,6 +28,7 @@ EXAMPLE = "cte-jax report runs/normotensive runs/stiff --out report/"
 COLUMNS = (
     ("run", "run"),
     ("status", "status"),
+    ("ok", "ok"),
     ("periods", "periods"),
     ("mpa_mean_mmHg", "MPA mean (mmHg)"),
     ("mpa_systolic_mmHg", "MPA sys (mmHg)"),
@@ -38,11 +48,20 @@ COLUMNS = (
 )
 """(CSV column, Markdown header) of the metrics table."""
 
+RESULT_COLUMNS = tuple(k for k, _ in COLUMNS
+                       if k not in ("run", "status", "ok", "periods", "convention", "run_dir"))
+"""Columns holding results: blank for a failed run (its arrays are a frozen state)."""
+
+
+def run_failure(rd: RunData) -> str | None:
+    """`"FAILED (status …)"` for a run whose summary.json records a failure, else None."""
+    return summary_failure(rd.summary)
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Register the command's options."""
     p.add_argument("runs", nargs="+", metavar="DIR", help="`cte-jax simulate --out` directories")
-    p.add_argument("--out", metavar="DIR", required=True, help="output directory (atomic)")
+    add_out_argument(p, required=True, help="output directory")
     p.add_argument(
         "--labels", metavar="A,B,...",
         help="comma-separated names of the runs (default: the directory names)",
@@ -88,7 +107,8 @@ def kl_against_first(runs: list[RunData]) -> list[float | None]:
     out: list[float | None] = []
     for rd in runs:
         ok = (
-            first.pdf is not None and rd.pdf is not None
+            run_failure(first) is None and run_failure(rd) is None
+            and first.pdf is not None and rd.pdf is not None
             and first.pdf_grid is not None and rd.pdf_grid is not None
             and first.pdf_grid.shape == rd.pdf_grid.shape
             and np.allclose(first.pdf_grid, rd.pdf_grid)
@@ -102,7 +122,11 @@ def kl_against_first(runs: list[RunData]) -> list[float | None]:
 
 
 def metrics_rows(runs: list[RunData], kl_first: list[float | None]) -> list[dict[str, Any]]:
-    """One row of summary metrics per run (keys: the CSV columns of `COLUMNS`)."""
+    """One row of summary metrics per run (keys: the CSV columns of `COLUMNS`).
+
+    A failed run (summary.json `ok` false or a status other than OK) keeps its name,
+    status, periods and convention, `ok` false, and no results (`RESULT_COLUMNS` None).
+    """
     rows = []
     for rd, klf in zip(runs, kl_first):
         s = rd.summary
@@ -124,6 +148,9 @@ def metrics_rows(runs: list[RunData], kl_first: list[float | None]) -> list[dict
         for k in ("mpa", "lpa", "rpa"):
             row[f"reflection_{k}"] = refl.get(k)
             row[f"wss_{k}_dyn_cm2"] = w.get(k)
+        row["ok"] = run_failure(rd) is None
+        if not row["ok"]:
+            row.update(dict.fromkeys(RESULT_COLUMNS))
         rows.append(row)
     return rows
 
@@ -151,18 +178,29 @@ def write_tables(out: Path, rows: list[dict[str, Any]], dirs: list[str]) -> None
         "| " + " | ".join(h for _, h in md_keys) + " |",
         "|" + "---|" * len(md_keys),
     ]
-    lines += ["| " + " | ".join(_fmt(r.get(k)) for k, _ in md_keys) + " |" for r in rows]
+    def cell(r: dict[str, Any], k: str) -> str:
+        if k == "status" and r.get("ok") is False:  # visible in the rendered table
+            return f"**FAILED** ({_fmt(r.get(k))})"
+        return _fmt(r.get(k))
+
+    lines += ["| " + " | ".join(cell(r, k) for k, _ in md_keys) + " |" for r in rows]
     lines += ["", "R: wave reflection coefficient at the vessel mid-points (each run's "
               "convention); WSS: time-mean wall shear stress at the mid-points (eq. 6); "
-              "KL: D(baseline ‖ run) of the perfusion PDFs (nats)."]  # fmt: skip
+              "KL: D(baseline ‖ run) of the perfusion PDFs (nats). A FAILED run has no "
+              "results (–) and is not drawn."]  # fmt: skip
     (out / "metrics.md").write_text("\n".join(lines) + "\n")
 
 
-def _pressure_flow_wss(out: Path, runs: list[RunData]) -> str:
+def _pressure_flow_wss(out: Path, runs: list[RunData]) -> str | None:
+    """`pressure_flow_wss.png` of the OK runs (None when no run is OK)."""
     from ..plots_analysis import plot_pressure_flow_wss
     from ..units import MMHG
     from ._rundir import wss
 
+    failed = [f"{rd.label} {run_failure(rd)}" for rd in runs if run_failure(rd) is not None]
+    runs = [rd for rd in runs if run_failure(rd) is None]
+    if not runs:
+        return None
     names = named_vessels(runs[0])
     n = runs[0].t.size
     t = phase(runs[0])
@@ -178,6 +216,8 @@ def _pressure_flow_wss(out: Path, runs: list[RunData]) -> str:
             "wss": _resample(rd, tau[:, 1, vs], n),
         }
     fig = plot_pressure_flow_wss(t, scen, vessel_labels=list(names))
+    if failed:
+        fig.suptitle("not drawn: " + "; ".join(failed), color="red", fontsize="small")
     fig.savefig(out / "pressure_flow_wss.png", dpi=FIGURE_DPI)
     return "pressure_flow_wss.png"
 
@@ -197,6 +237,13 @@ def _wia_grid(out: Path, runs: list[RunData]) -> str:
         names = named_vessels(rd)
         t = phase(rd)
         refl = rd.summary.get("reflection") or {}
+        failed = run_failure(rd)
+        if failed is not None:  # the row says so instead of drawing the frozen state
+            for j in range(len(cols)):
+                axes[i, j].set_axis_off()
+            axes[i, 0].set_title(f"{rd.label}: {failed}, not drawn", color="red",
+                                 fontsize="small", loc="left")  # fmt: skip
+            continue
         for j, name in enumerate(cols):
             ax = axes[i, j]
             if name not in names:
@@ -217,7 +264,9 @@ def _wia_grid(out: Path, runs: list[RunData]) -> str:
         axes[i, 0].set_ylabel("WI (W m$^{-2}$ s$^{-2}$)")
     for j in range(len(cols)):
         axes[-1, j].set_xlabel("t (s)")
-    axes[0, -1].legend(fontsize="x-small", loc="upper right")
+    drawn = [i for i, rd in enumerate(runs) if run_failure(rd) is None]
+    if drawn:
+        axes[drawn[0], -1].legend(fontsize="x-small", loc="upper right")
     fig.savefig(out / "wia.png", dpi=FIGURE_DPI)
     return "wia.png"
 
@@ -227,7 +276,8 @@ def _perfusion(out: Path, runs: list[RunData], kl_first: list[float | None]) -> 
 
     from ..plots_analysis import plot_perfusion_maps
 
-    have = [(rd, k) for rd, k in zip(runs, kl_first) if rd.pdf is not None]
+    have = [(rd, k) for rd, k in zip(runs, kl_first)
+            if rd.pdf is not None and run_failure(rd) is None]  # fmt: skip
     if not have:
         return None
     maps_ok = all(rd.tissue_points is not None and rd.tissue_index is not None for rd, _ in have)
@@ -258,16 +308,24 @@ def _perfusion(out: Path, runs: list[RunData], kl_first: list[float | None]) -> 
 
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
+    check_out_args(args)
     labels = _labels(args)
     runs = [load_run(d, label=lab) for d, lab in zip(args.runs, labels)]
     kl_first = kl_against_first(runs)
     rows = metrics_rows(runs, kl_first)
     notes = []
-    with atomic_output_dir(args.out) as out:
+    with atomic_output_dir(args.out, command=NAME, overwrite=args.overwrite) as out:
         assert out is not None
         write_tables(out, rows, [str(Path(d)) for d in args.runs])
         files = ["metrics.csv", "metrics.md"]
-        files.append(_pressure_flow_wss(out, runs))
+        for rd in runs:
+            if run_failure(rd) is not None:
+                notes.append(f"run {rd.label} {run_failure(rd)}: no results tabulated, not drawn")
+        pfw = _pressure_flow_wss(out, runs)
+        if pfw is None:
+            notes.append("no run is OK: pressure_flow_wss.png not written")
+        else:
+            files.append(pfw)
         files.append(_wia_grid(out, runs))
         perf = _perfusion(out, runs, kl_first)
         if perf is None:

@@ -30,7 +30,8 @@ import time
 
 import numpy as np
 
-from ._common import CommandError, atomic_output_dir, print_json, write_json
+from ._common import CommandError, positive_int, print_json, write_json
+from ._output import add_out_argument, atomic_output_dir, check_out_args
 from .sensitivity import add_model_arguments, build_models
 
 NAME = "select"
@@ -62,7 +63,7 @@ def _weights(text: str) -> dict[str, float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Register the command's options."""
     add_model_arguments(p)
-    p.add_argument("--k", type=int, default=3, help="number of lesions to treat (default 3)")
+    p.add_argument("--k", type=positive_int, default=3, help="number of lesions to treat (default 3)")
     p.add_argument("--method", default="gradient",
                    choices=("gradient", "scp", "milp", "greedy", "greedy_eval", "exhaustive"),
                    help="selection method (gradient = scp, the default)")
@@ -72,15 +73,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gradient-cost", type=float, default=2.0,
                    help="cost of one gradient in forward simulations, for the "
                    "simulation-equivalent count (default 2; benchmarks/grad.py measures it)")
-    p.add_argument("--max-evaluations", type=int, default=None,
+    p.add_argument("--max-evaluations", type=positive_int, default=None,
                    help="cap on forward simulations of the selection")
     p.add_argument("--compare-exhaustive", action="store_true",
                    help="also evaluate all C(n, k) treatments: rank and simulations saved")
     p.add_argument("--exhaustive-results", metavar="CSV",
                    help="bpa_results.csv of `cte-jax bpa` on the same case (all k-subsets): "
                    "rank the selection among its rows instead of re-simulating them")
-    p.add_argument("--out", metavar="DIR",
-                   help="write selection.json, trajectory.csv, candidates.csv, selection.png")
+    add_out_argument(p, help="write selection.json, trajectory.csv, candidates.csv, "
+                     "selection.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
 
 
@@ -129,6 +130,7 @@ def objective_args(plan, settings, weights, *, perfusion=None, warm_start=True):
 
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
+    check_out_args(args)
     from math import comb
     from pathlib import Path
 
@@ -138,6 +140,8 @@ def run(args: argparse.Namespace) -> int:
     if args.exhaustive_results and not Path(args.exhaustive_results).is_file():
         # checked before the selection's simulations, not after them
         raise CommandError(f"--exhaustive-results: no such file {args.exhaustive_results}")
+    if args.objective.get("kl", 0.0) and args.network is not None:
+        raise CommandError("kl in --objective needs lung tissue: only the built-in network has it")
     t0 = time.perf_counter()
     cm, _, settings, info = build_models(args, baseline=False)
     n = len(cm.case.lesions)
@@ -191,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
     if args.compare_exhaustive and method != "exhaustive":
         exh = exhaustive_search(treatment_objective, args.k, n, args=oargs, batch_size=32)
         summary.update(comparison(res, exh))
-    with atomic_output_dir(args.out) as out:
+    with atomic_output_dir(args.out, command=NAME, overwrite=args.overwrite) as out:
         if out is not None:
             write_json(out / "selection.json", summary)
             rows = ["iteration,objective,trial_objective,radius,predicted,actual,ratio,accepted,w"]

@@ -20,7 +20,8 @@ import time
 import numpy as np
 
 from ..conventions import CONVENTIONS
-from ._common import CommandError, atomic_output_dir, print_json, write_json
+from ._common import CommandError, positive_float, positive_int, print_json, write_json
+from ._output import add_out_argument, atomic_output_dir, check_out_args
 
 NAME = "sensitivity"
 HELP = "gradients of mPAP, R_MPA, KL and every FFR w.r.t. lesion, wall, tree and radius parameters"
@@ -52,12 +53,12 @@ def add_model_arguments(p: argparse.ArgumentParser, *, scenario_default: str = "
     p.add_argument("--convention", choices=sorted(CONVENTIONS), default=None,
                    help="model convention (default: colebank2021 for a reference "
                    "directory, consistent otherwise)")
-    p.add_argument("--dt", type=float, default=None,
+    p.add_argument("--dt", type=positive_float, default=None,
                    help="time step (s); default T/16384 (the reference)")
-    p.add_argument("--periods", type=int, default=6,
+    p.add_argument("--periods", type=positive_int, default=6,
                    help="fixed number of simulated periods (reverse-mode differentiable; "
                    "default 6)")
-    p.add_argument("--samples", type=int, default=256,
+    p.add_argument("--samples", type=positive_int, default=256,
                    help="output samples per period (default 256)")
 
 
@@ -72,9 +73,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "per parameter)")
     p.add_argument("--no-kl", action="store_true",
                    help="skip the KL output (saves the normotensive baseline run)")
-    p.add_argument("--out", metavar="DIR",
-                   help="write sensitivity.csv, jacobian.csv, normalised.csv, summary.json, "
-                   "sensitivity.png")
+    add_out_argument(p, help="write sensitivity.csv, jacobian.csv, normalised.csv, "
+                     "summary.json, sensitivity.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
 
 
@@ -137,6 +137,7 @@ def build_models(args, *, baseline: bool):
 
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
+    check_out_args(args)
     from ..sensitivity import SensitivityProblem, case_parameters
 
     t0 = time.perf_counter()
@@ -158,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
         "status": res.status, "last_sse_mmhg2": res.last_sse_mmhg2,
         "build_time_s": t_build, "jacobian_time_s": res.wall_time_s, "lesions": lesion_info,
     })  # fmt: skip
-    with atomic_output_dir(args.out) as out:
+    with atomic_output_dir(args.out, command=NAME, overwrite=args.overwrite) as out:
         if out is not None:
             _write_tables(out, res, ps)
             write_json(out / "summary.json", summary)

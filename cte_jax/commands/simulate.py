@@ -11,7 +11,8 @@ import numpy as np
 
 from ..conventions import CONVENTIONS
 from ..units import PERIOD
-from ._common import CommandError, atomic_output_dir, print_json, write_json
+from ._common import CommandError, positive_float, positive_int, print_json, write_json
+from ._output import add_out_argument, atomic_output_dir, check_out_args
 from ._rundir import (
     add_analysis_arguments,
     analyse,
@@ -43,9 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--outlet", choices=("exact", "fast"), default="fast",
                    help="structured-tree outlet: fast (pole–residue IIR fit, default) or "
                    "exact (block-FFT one-period convolution)")
-    p.add_argument("--dt", type=float, default=None,
+    p.add_argument("--dt", type=positive_float, default=None,
                    help="time step (s); default T/16384 (the reference)")
-    p.add_argument("--max-periods", type=int, default=20, help="cap of the convergence loop")
+    p.add_argument("--max-periods", type=positive_int, default=20, help="cap of the convergence loop")
     p.add_argument(
         "--scenario", choices=("normotensive", "a", "b", "c", "d"), default=None,
         help="Colebank et al. (2021) scenario (Tables 1-3) applied to the base network: "
@@ -58,8 +59,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(severity or K_perm cm^2)[, length cm] (default: the built-in network's 9 ring + "
         "11 web lesions, or lesions.csv next to a reference directory)",
     )  # fmt: skip
-    p.add_argument("--out", metavar="DIR",
-                   help="write summary.json, waveforms.npz, terminals.csv, pressure_flow.png")
+    add_out_argument(p, help="write summary.json, waveforms.npz, terminals.csv, "
+                     "pressure_flow.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     add_analysis_arguments(p)
 
@@ -197,6 +198,7 @@ def _steps(args, period: float, command: str = "simulate") -> int:
 
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
+    check_out_args(args)
     import jax
 
     from ..solver import SolverSettings, Status, simulate
@@ -255,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
         "periods": int(sol.periods),
         "converged": bool(sol.converged),
         "status": Status(int(sol.status)).name.lower(),
+        "ok": int(sol.status) == 0,
         "compile_time_s": t_compile,
         "run_time_s": t_run,
         "steps_per_period": steps,
@@ -267,8 +270,12 @@ def run(args: argparse.Namespace) -> int:
         summary["n_vessels_simulated"] = cm.model.n_vessels
         summary["lesions"] = lesion_rows
     analysis = analyse(actx, sol)
-    summary.update(analysis.metrics)
-    with atomic_output_dir(args.out) as out:
+    failure = None
+    if int(sol.status) == 0:
+        summary.update(analysis.metrics)
+    else:
+        failure = _mark_failed(summary, sol, analysis.metrics)
+    with atomic_output_dir(args.out, command=NAME, overwrite=args.overwrite) as out:
         if out is not None:
             write_run_outputs(out, actx, sol, analysis, summary)
             write_json(out / "summary.json", summary)
@@ -278,15 +285,51 @@ def run(args: argparse.Namespace) -> int:
                 rows.append(f"{topo.labels[t]},{qm[2, t]:.8g},{p[:, 2, t].mean():.8g},"
                             f"{p[:, 2, t].min():.8g},{p[:, 2, t].max():.8g}")
             (out / "terminals.csv").write_text("\n".join(rows) + "\n")
-            _figure(out / "pressure_flow.png", np.asarray(sol.t), p, q, [root, *d[:2]])
+            if failure is None:  # a failed run's arrays are its frozen state: not drawn
+                _figure(out / "pressure_flow.png", np.asarray(sol.t), p, q, [root, *d[:2]])
     if args.json:
         print_json(summary)
-    else:
+    if failure is not None:
+        where = f"; outputs marked failed in {args.out}" if args.out else ""
+        raise CommandError(f"{failure}{where}")
+    if not args.json:
         print(f"MPA {summary['mpa_systolic_mmHg']:.2f}/{summary['mpa_diastolic_mmHg']:.2f} "
               f"({summary['mpa_mean_mmHg']:.2f}) mmHg, {summary['periods']} periods, "
               f"status {summary['status']}, run {t_run:.1f} s (+{t_compile:.1f} s compile)")
     del MMHG
-    return 0 if int(sol.status) == 0 else 1
+    return 0
+
+
+RESULT_KEYS = ("mpa_mean_mmHg", "mpa_systolic_mmHg", "mpa_diastolic_mmHg", "flow_fraction_lpa",
+               "flow_fraction_rpa")
+"""Scalar results of `summary.json` that a failed run reports as null."""
+
+
+def _mark_failed(summary: dict, sol, metrics: dict) -> str:
+    """Mark `summary` as a failed run's (in place) and return the one-line error.
+
+    A failed run's arrays are the solver's state frozen at the failing step, not a
+    periodic solution: its scalar results (`RESULT_KEYS`, the lesion FFRs) become null
+    and the analysis metrics (reflection, WSS, perfusion, KL) are left out, so nothing
+    reads them as a result; `ok` is false and `failure` says where it failed (status,
+    time step, period). `waveforms.npz` still holds the frozen state (for diagnosis).
+    """
+    from ..solver import Status
+
+    name = Status(int(sol.status)).name.lower()
+    steps = int(summary["steps_per_period"])
+    step = int(np.asarray(sol.stats.failed_step))
+    summary.update(dict.fromkeys(RESULT_KEYS))
+    for row in summary.get("lesions") or []:  # keep which lesion where, not its FFR
+        row["ffr"] = None
+    summary["failure"] = {"status": name, "failed_step": step,
+                          "failed_period": step // steps + 1 if step >= 0 else None}  # fmt: skip
+    notes = list(metrics.get("analysis_notes", []))
+    notes.append("the run failed: results, analysis metrics and figures not reported")
+    summary["analysis_notes"] = notes
+    at = f" at step {step} (period {step // steps + 1})" if step >= 0 else ""
+    hint = "; try a smaller --dt" if name in ("cfl_violated", "non_finite", "negative_area") else ""
+    return f"the run FAILED (status {name}){at}{hint}"
 
 
 def _figure(path, t, p, q, vessels):

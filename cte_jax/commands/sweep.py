@@ -11,12 +11,14 @@ FFRs, one column per lesion type).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
 
 from ..conventions import CONVENTIONS
-from ._common import CommandError, atomic_output_dir, print_json, write_json
+from ._common import CommandError, positive_float, positive_int, print_json, write_json
+from ._output import add_out_argument, atomic_output_dir, check_out_args
 
 NAME = "sweep"
 HELP = "lesion severity sweeps (paper Fig. 2): mean MPA pressure and FFR of every lesion"
@@ -65,11 +67,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "from 1.5 to 0.003, geometric)")
     p.add_argument("--only", choices=("ring", "web"), default=None,
                    help="run one sweep only")
-    p.add_argument("--dt", type=float, default=None,
+    p.add_argument("--dt", type=positive_float, default=None,
                    help="time step (s); default T/16384 (the reference)")
-    p.add_argument("--max-periods", type=int, default=20, help="cap of the convergence loop")
-    p.add_argument("--out", metavar="DIR",
-                   help="write sweep_ring.csv, sweep_web.csv, summary.json, sweep.png")
+    p.add_argument("--max-periods", type=positive_int, default=20, help="cap of the convergence loop")
+    add_out_argument(p, help="write sweep_ring.csv, sweep_web.csv, summary.json, sweep.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
 
 
@@ -105,6 +106,7 @@ def _base(args):
 
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
+    check_out_args(args)
     import jax
 
     from ..case_model import lesion_sweep, scenario
@@ -143,25 +145,31 @@ def run(args: argparse.Namespace) -> int:
         )
         t_run = time.perf_counter() - t0
         status = [Status(int(s)).name.lower() for s in np.asarray(res.status)]
-        ffr = np.asarray(res.ffr)
+        # A failed member's values are its frozen state, not a result: NaN here, null in
+        # summary.json, blank in the CSV, not drawn.
+        ok = np.asarray(res.status) == 0
+        mpa = np.where(ok, np.asarray(res.mpa_mean_mmhg, dtype=float), np.nan)
+        ffr = np.where(ok[:, None], np.asarray(res.ffr, dtype=float), np.nan)
         summary["sweeps"][kind] = {
             "values": values.tolist(),
             "value_name": "severity" if kind == "ring" else "K_perm_cm2",
             "lesion_index": index,
             "lesion_vessel": [base.topology.labels[lesions[i].vessel] for i in index],
-            "mpa_mean_mmHg": np.asarray(res.mpa_mean_mmhg).tolist(),
-            "ffr_min": ffr.min(axis=1).tolist(),
-            "ffr_mean": ffr.mean(axis=1).tolist(),
-            "ffr_max": ffr.max(axis=1).tolist(),
+            "mpa_mean_mmHg": _nulls(mpa),
+            "ffr_min": _nulls(ffr.min(axis=1)),
+            "ffr_mean": _nulls(ffr.mean(axis=1)),
+            "ffr_max": _nulls(ffr.max(axis=1)),
             "status": status,
+            "ok": ok.tolist(),
+            "n_failed": int(np.sum(~ok)),
             "periods": np.asarray(res.periods).tolist(),
             "batch_size": int(values.size),
             "compilations": len(traces),
             "build_time_s": t_build,
             "run_time_s": t_run,
         }
-        results[kind] = (values, np.asarray(res.mpa_mean_mmhg), ffr, index, status, res.periods)
-    with atomic_output_dir(args.out) as out:
+        results[kind] = (values, mpa, ffr, index, status, res.periods)
+    with atomic_output_dir(args.out, command=NAME, overwrite=args.overwrite) as out:
         if out is not None:
             for kind, (values, mpa, ffr, index, status, periods) in results.items():
                 name = "severity" if kind == "ring" else "K_perm_cm2"
@@ -170,8 +178,8 @@ def run(args: argparse.Namespace) -> int:
                 rows = [",".join(head)]
                 for b in range(values.size):
                     rows.append(",".join(
-                        [f"{values[b]:.6g}", f"{mpa[b]:.8g}", status[b], str(int(periods[b]))]
-                        + [f"{x:.8g}" for x in ffr[b]]
+                        [f"{values[b]:.6g}", _cell(mpa[b]), status[b], str(int(periods[b]))]
+                        + [_cell(x) for x in ffr[b]]
                     ))  # fmt: skip
                 (out / f"sweep_{kind}.csv").write_text("\n".join(rows) + "\n")
             write_json(out / "summary.json", summary)
@@ -180,12 +188,31 @@ def run(args: argparse.Namespace) -> int:
         print_json(summary)
     else:
         for kind, s in summary["sweeps"].items():
-            print(f"{kind}: mPAP {s['mpa_mean_mmHg'][0]:.2f} → {s['mpa_mean_mmHg'][-1]:.2f} mmHg, "
-                  f"FFR mean {s['ffr_mean'][-1]:.3f} [{s['ffr_min'][-1]:.3f}, "
-                  f"{s['ffr_max'][-1]:.3f}] at {s['values'][-1]:g}, {s['batch_size']} members "
+            good = [b for b, k in enumerate(s["ok"]) if k]
+            if not good:
+                print(f"{kind}: every member FAILED")
+                continue
+            a, b = good[0], good[-1]  # the ends of the sweep that gave results
+            print(f"{kind}: mPAP {s['mpa_mean_mmHg'][a]:.2f} → {s['mpa_mean_mmHg'][b]:.2f} mmHg, "
+                  f"FFR mean {s['ffr_mean'][b]:.3f} [{s['ffr_min'][b]:.3f}, "
+                  f"{s['ffr_max'][b]:.3f}] at {s['values'][b]:g}, {s['batch_size']} members "
                   f"in {s['run_time_s']:.1f} s ({s['compilations']} compilation)")
-    ok = all(st == "ok" for s in summary["sweeps"].values() for st in s["status"])
-    return 0 if ok else 1
+    failed = [f"{kind} {s['values'][b]:g} ({st})" for kind, s in summary["sweeps"].items()
+              for b, st in enumerate(s["status"]) if st != "ok"]  # fmt: skip
+    if failed:
+        print(f"cte-jax sweep: {len(failed)} member(s) FAILED, not reported as results: "
+              + ", ".join(failed), file=sys.stderr)
+    return 0 if not failed else 1
+
+
+def _nulls(x: np.ndarray) -> list[float | None]:
+    """Floats for summary.json, None where NaN (a failed member)."""
+    return [None if np.isnan(v) else float(v) for v in np.asarray(x, dtype=float)]
+
+
+def _cell(x: float) -> str:
+    """A CSV cell: blank for a failed member (NaN)."""
+    return "" if np.isnan(x) else f"{x:.8g}"
 
 
 def _figure(path, results) -> None:
@@ -198,17 +225,28 @@ def _figure(path, results) -> None:
     fig, ax = plt.subplots(2, len(kinds), figsize=(5.5 * len(kinds), 6), sharex="col",
                            squeeze=False)
     for c, kind in enumerate(kinds):
-        values, mpa, ffr, _, _, _ = results[kind]
+        values, mpa, ffr, _, status, _ = results[kind]
         pos = np.arange(values.size)
-        ax[0, c].plot(pos, mpa, "o-", color="k")
+        bad = np.asarray([st != "ok" for st in status])
+        ax[0, c].plot(pos, mpa, "o-", color="k")  # NaN (failed) members break the line
         ax[0, c].set_ylabel("mean MPA pressure (mmHg)")
-        ax[1, c].boxplot([ffr[b] for b in range(values.size)], positions=pos, widths=0.6)
+        good = [b for b in range(values.size) if not bad[b]]
+        if good:
+            ax[1, c].boxplot([ffr[b] for b in good], positions=pos[good], widths=0.6)
+        for a in ax[:, c]:  # mark failed members at the bottom of each panel, no value
+            if bad.any():
+                a.plot(pos[bad], np.zeros(int(bad.sum())), "x", color="red", ms=9, clip_on=False,
+                       transform=a.get_xaxis_transform(), label="FAILED")
         ax[1, c].set_ylabel("FFR")
         ax[1, c].set_ylim(0, 1.05)
         labels = [f"{v:g}" for v in (values * 100 if kind == "ring" else values)]
         ax[1, c].set_xticks(pos, labels, rotation=45 if kind == "web" else 0)
         ax[1, c].set_xlabel("area reduction (%)" if kind == "ring" else "K_perm (cm²)")
-        ax[0, c].set_title("ring-like lesions" if kind == "ring" else "web-like lesions")
+        title = "ring-like lesions" if kind == "ring" else "web-like lesions"
+        if bad.any():
+            names = sorted({st for st in status if st != "ok"})
+            title += f" — {int(bad.sum())} FAILED ({', '.join(names)}), ✗: not drawn"
+        ax[0, c].set_title(title, color="red" if bad.any() else "k")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -8,7 +8,8 @@ import numpy as np
 
 from ..conventions import CONVENTIONS, get_convention
 from ..units import PERIOD
-from ._common import CommandError, atomic_output_dir, print_json, write_json
+from ._common import CommandError, print_json, write_json
+from ._output import add_out_argument, atomic_output_dir, check_out_args
 
 NAME = "tree"
 HELP = "input impedance Z(ω) at the root of one structured tree"
@@ -36,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--convention", choices=sorted(CONVENTIONS), default="consistent", help="model convention"
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
-    p.add_argument("--out", metavar="DIR", help="write impedance.json and impedance.csv there")
+    add_out_argument(p, help="write impedance.json and impedance.csv there")
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -56,6 +57,7 @@ def _check(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
+    check_out_args(args)
     from ..tree import StructuredTree, harmonic_frequencies, root_impedance, tree_table_stats
 
     _check(args)
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         "re": z.real,
         "im": z.imag,
     }
-    with atomic_output_dir(args.out) as out:
+    with atomic_output_dir(args.out, command=NAME, overwrite=args.overwrite) as out:
         if out is not None:
             write_json(out / "impedance.json", result)
             np.savetxt(

@@ -519,6 +519,11 @@ def treatment_metrics(
 ) -> dict[str, Array]:
     """Metrics of one treatment (pure; jit/vmap/grad). See the module docstring.
 
+    [`solution_metrics`][cte_jax.treatment.bpa.solution_metrics] of
+    [`treatment_solution`][cte_jax.treatment.bpa.treatment_solution]: the model and
+    solution behind the metrics are those a caller gets from `treatment_solution` with
+    the same arguments.
+
     Arguments:
         plan: From [`make_plan`][cte_jax.treatment.bpa.make_plan].
         w: Weights [n].
@@ -533,11 +538,48 @@ def treatment_metrics(
         `perfusion`), `ffr` [n] (eq. 14, lesion-list order), `split_lpa` (LPA / MPA
         mean flow), `status` (int, 0 = OK), `converged` (bool), `periods` (int).
     """
+    m, sol = treatment_solution(plan, w, settings, initial=initial)
+    return solution_metrics(plan, m, sol, perfusion=perfusion)
+
+
+def treatment_solution(
+    plan: TreatmentPlan,
+    w: Float[ArrayLike, " n"],
+    settings: SolverSettings,
+    *,
+    initial: SolverState | None = None,
+) -> tuple[Model, Solution]:
+    """The treated model of `w` and its simulation: the one computation of a treatment.
+
+    [`treatment_metrics`][cte_jax.treatment.bpa.treatment_metrics] (hence every member
+    of [`make_batch_metrics`][cte_jax.treatment.bpa.make_batch_metrics] and the search)
+    and the figure run of `cte-jax bpa` both call this, so a treatment drawn is the
+    treatment ranked. It is [`treated_model`][cte_jax.treatment.bpa.treated_model],
+    then, for a warm start, [`rescale_state`][cte_jax.treatment.bpa.rescale_state] of
+    `initial` to the treated model, then [`simulate`][cte_jax.simulate]. Warm-starting
+    the treated model from the untreated state *without* the rescaling starts every
+    restored vessel at A/A0 ≈ 0.44 and breaks the first steps (NON_FINITE or
+    NEWTON_RESIDUAL on the built-in network; issue 20).
+
+    Pure JAX: jit, vmap and grad in w.
+
+    Arguments:
+        plan: From [`make_plan`][cte_jax.treatment.bpa.make_plan].
+        w: Treatment weights in [0, 1], one per lesion (lesion-list order), [n].
+        settings: Solver settings.
+        initial: Warm start, the *untreated* model's state (e.g.
+            `pre_treatment_state(...).final_state`; rescaled here), or None for a run
+            from rest.
+
+    Returns:
+        (treated model, its [`Solution`][cte_jax.Solution]); check
+        `solution.status` (0 = OK) before using the solution as a result.
+    """
     m = treated_model(plan, w)
     if initial is not None:
+        # The state is the untreated model's: widen A with the restored A0 (see rescale_state).
         initial = rescale_state(plan, m, initial)
-    sol = simulate(m, settings=settings, initial=initial)
-    return solution_metrics(plan, m, sol, perfusion=perfusion)
+    return m, simulate(m, settings=settings, initial=initial)
 
 
 def rescale_state(plan: TreatmentPlan, model: Model, state: SolverState) -> SolverState:
@@ -602,4 +644,5 @@ __all__ = [
     "solution_metrics",
     "treated_model",
     "treatment_metrics",
+    "treatment_solution",
 ]

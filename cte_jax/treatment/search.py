@@ -42,6 +42,7 @@ import re
 import sys
 import time
 import warnings
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -70,6 +71,8 @@ __all__ = [
     "SearchError",
     "SearchResult",
     "read_results_csv",
+    "planned_manifest",
+    "resumable",
     "run_search",
 ]
 
@@ -204,10 +207,65 @@ def _read_chunk(
                 out[name] = a
             if len(z.files) != 3 + len(spec):
                 raise ValueError("it holds other metrics")
-    except (OSError, ValueError, KeyError) as exc:
-        warnings.warn(f"{path}: recomputing this chunk ({exc})", stacklevel=3)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        # A truncated or foreign file is never trusted: the chunk is computed again.
+        warnings.warn(f"{path}: unreadable or not this chunk ({exc or type(exc).__name__}); "
+                      "recomputing this chunk", stacklevel=3)
         return None
     return out
+
+
+def planned_manifest(
+    weights: np.ndarray,
+    *,
+    chunk_size: int,
+    n_devices: int,
+    settings: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The part of a search's `search.json` known before anything is traced.
+
+    Lets a command check cheaply, before building a model, whether an output
+    directory holds the same search (a resume) or another one.
+
+    Arguments:
+        weights: Treatment weights `[C, n]`.
+        chunk_size: Requested chunk size (rounded as `run_search` rounds it).
+        n_devices: Number of devices the chunks are split over.
+        settings: JSON-serialisable description of everything else that determines
+            the results (the physics settings of the metric function); recorded in the
+            manifest so that a search with other settings is never resumed from these
+            chunks.
+
+    Returns:
+        The manifest entries `n_rows`, `n_lesions`, `chunk_size`, `weights_sha256` and
+        (when given) `settings`.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    out: dict[str, Any] = {
+        "n_rows": int(w.shape[0]),
+        "n_lesions": int(w.shape[1]),
+        "chunk_size": _round_chunk(chunk_size, int(w.shape[0]), n_devices),
+        "weights_sha256": _digest(w),
+    }
+    if settings is not None:
+        out["settings"] = json.loads(json.dumps(dict(settings)))
+    return out
+
+
+def resumable(out_dir: str | os.PathLike, planned: Mapping[str, Any]) -> list[str] | None:
+    """Compare `out_dir/search.json` with a [`planned_manifest`][cte_jax.treatment.search.planned_manifest].
+
+    Returns:
+        None when the directory holds no readable manifest, else the keys that differ
+        (empty: the same search, safe to resume).
+    """
+    try:
+        old = json.loads((Path(out_dir) / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(old, dict) or old.get("format") != _FORMAT:
+        return None
+    return sorted(k for k in planned if old.get(k) != planned[k])
 
 
 def _prepare_dir(
@@ -276,6 +334,7 @@ def run_search(
     devices: Sequence[jax.Device] | None = None,
     treatments: np.ndarray | None = None,
     results_name: str = RESULTS_CSV,
+    settings: Mapping[str, Any] | None = None,
 ) -> SearchResult:
     """Evaluate `metric_fn` on every treatment, in resumable chunks, over all devices.
 
@@ -302,6 +361,9 @@ def run_search(
             `lesion_1 … lesion_k` columns (default: recovered from 0/1 weights; for
             fractional weights the CSV gets `w_0 … w_{n−1}` columns instead).
         results_name: File name of the results CSV in `out_dir`.
+        settings: JSON-serialisable description of the physics behind `metric_fn`
+            (time step, periods, scenario, …), stored in `search.json`: a resume with
+            other settings is refused like one with other weights.
 
     Returns:
         A [`SearchResult`][cte_jax.treatment.search.SearchResult]. The CSV has the
@@ -360,11 +422,8 @@ def run_search(
     if out_path is not None:
         manifest = {
             "format": _FORMAT,
-            "n_rows": n_rows,
-            "n_lesions": n_lesions,
-            "chunk_size": size,
+            **planned_manifest(w, chunk_size=size, n_devices=n_dev, settings=settings),
             "n_chunks": n_chunks,
-            "weights_sha256": _digest(w),
             "outputs": spec,
         }
         _prepare_dir(out_path, manifest, resume, results_name, writer)
