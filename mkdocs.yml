@@ -34,6 +34,7 @@ plugins:
             separate_signature: true
 nav:
   - Home: index.md
+  - Getting started in Python: python.md
   - Reproducing Colebank 2021: reproduction.md
   - Network and topology: network.md
   - Default case: default_case.md
@@ -49,5 +50,6 @@ nav:
   - Selection and inference: select_infer.md
   - Conventions: conventions.md
   - Command line: cli.md
+  - Output files: outputs.md
   - Example notebooks: notebooks.md
   - Gallery: gallery.md

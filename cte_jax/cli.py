@@ -128,9 +128,27 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
 
 
+def entry(argv: Sequence[str] | None = None) -> None:
+    """The `cte-jax` console script: `main`, then exit with its status.
+
+    After an interrupt the process ends with `os._exit` once everything is cleaned up
+    and flushed: XLA's runtime threads, stopped mid-compilation or mid-run by the
+    interrupt, can crash the interpreter's normal shutdown (seen as SIGSEGV instead
+    of status 130).
+    """
+    import os
+
+    code = main(argv)
+    if code == EXIT_INTERRUPTED:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

@@ -165,6 +165,7 @@ def test_recompute_and_interpolate_outlets_agree_at_0_and_1(cm, plan, plan_recom
     assert 0 < rel < 0.1
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_batch_equals_single_runs_and_compiles_once(plan, single):
     traces = []
     fn = bpa.make_batch_metrics(plan, SETTINGS)

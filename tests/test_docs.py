@@ -37,3 +37,25 @@ def test_public_symbols_documented(module):
         if full not in documented and home not in documented and not by_leaf:
             missing.append(full)
     assert not missing, f"public symbols without an API entry in docs/: {missing}"
+
+
+@pytest.mark.slow  # three compilations, about a minute on 2 cores; CI runs it
+def test_readme_python_example_runs_and_its_numbers_hold(capsys):
+    """The README's Python example, executed as written; the printed values must agree
+    with the comments beside them and the gradient with a central difference."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = re.search(r"## In Python\n\n```python\n(.*?)```", readme, re.S).group(1)
+    ns: dict = {}
+    exec(compile(code, "README.md", "exec"), ns)
+    out = capsys.readouterr().out
+    mpap08 = float(re.search(r"mPAP at severity 0.8: ([0-9.]+)", out).group(1))
+    grad08 = float(re.search(r"d mPAP / d severity: ([0-9.]+)", out).group(1))
+    assert abs(mpap08 - 31.0) < 0.05 and abs(grad08 - 20.4) < 0.05, out
+    import jax
+
+    f = jax.jit(ns["mpap"])
+    fd = (float(f(0.8 + 1e-4)) - float(f(0.8 - 1e-4))) / 2e-4
+    assert abs(grad08 - fd) < 1e-4 * abs(fd), (grad08, fd)

@@ -231,7 +231,8 @@ def _run(net, inflow, convention, **outlet):
 
 @pytest.mark.parametrize(
     ("convention", "tol_corrected", "tol_pure"),
-    [(COLEBANK2021, 1e-4, 0.05), (CONSISTENT, 0.01, None)],
+    [pytest.param(COLEBANK2021, 1e-4, 0.05, marks=pytest.mark.slow),  # > 20 s; CI runs it
+     (CONSISTENT, 0.01, None)],
     ids=["colebank2021", "consistent"],
 )
 def test_fast_steady_state_matches_exact_small_network(convention, tol_corrected, tol_pure):

@@ -269,6 +269,7 @@ def test_loss_in_pressure_continuity_and_mass_conservation_every_step(convention
     np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-6 * np.max(np.abs(want)))
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_robust_over_severity_and_permeability_one_batch():
     """Severities 0 … 0.95 and K_perm 1.5 … 0.003 (both conventions, one vmapped batch
     each, compiled once): every member OK and finite; mPAP non-decreasing in severity

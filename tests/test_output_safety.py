@@ -314,7 +314,6 @@ COMBOS = "lesion_1,lesion_2\n0,1\n1,2\n2,3\n0,3\n"
 @pytest.fixture
 def small_bpa(tmp_path, monkeypatch):
     """The bpa arguments (with --combos) for the small network, substituted in process."""
-    exec(_SMALL.format(tests=str(Path(__file__).parent)), {})
     from test_bpa_physics import LESIONS, small_base
 
     from cte_jax.commands import sweep
@@ -387,10 +386,11 @@ def test_bpa_out_rule_and_damaged_chunk(small_bpa, tmp_path, capsys):
     data = chunks[1].read_bytes()
     chunks[1].write_bytes(data[: len(data) // 3])
     chunks[2].write_bytes(b"")
-    assert cli.main([*argv, "--out", str(out)]) == 0
-    err = capsys.readouterr().err
-    assert chunks[1].name in err and chunks[2].name in err and "recomputing" in err
-    assert "Traceback" not in err
+    with pytest.warns(UserWarning, match="recomputing this chunk") as warned:
+        assert cli.main([*argv, "--out", str(out)]) == 0
+    named = " ".join(str(w.message) for w in warned)
+    assert chunks[1].name in named and chunks[2].name in named
+    assert "Traceback" not in capsys.readouterr().err
     assert (out / "bpa_results.csv").read_text() == csv1
     # another search (other dt) in the same directory needs --overwrite
     other = [a if a != repr(0.85 / 4096) else repr(0.85 / 5120) for a in argv]
@@ -443,8 +443,8 @@ def test_bpa_sigint_at_random_points_resumes_to_the_same_csv(tmp_path):
     argv = [*BPA_ARGS, "--combos", str(combos)]
     prog = _SMALL.format(tests=str(Path(__file__).parent)) + (
         "print('ready', flush=True)\n"
-        "from cte_jax.cli import main\n"
-        "sys.exit(main(sys.argv[1:]))\n"
+        "from cte_jax.cli import entry\n"
+        "entry(sys.argv[1:])\n"
     )
     cmd = [sys.executable, "-c", prog, *argv]
     ref = tmp_path / "ref"

@@ -74,7 +74,9 @@ RUN_LOOP = jax.jit(lambda m, s0: simulate(m, settings=TIGHT, initial=s0))
 
 
 @pytest.mark.parametrize(
-    "kind", ["windkessel", pytest.param("lesions", marks=pytest.mark.slow), "fast", "exact"]
+    "kind", ["windkessel", pytest.param("lesions", marks=pytest.mark.slow),
+             pytest.param("fast", marks=pytest.mark.slow),  # > 20 s on 2 cores; CI runs both
+             pytest.param("exact", marks=pytest.mark.slow)]
 )
 def test_split_run_equals_unsplit_run(kind):
     """2 periods at once = 1 period + 1 period continued from its final state, to
@@ -159,6 +161,7 @@ def test_warm_start_under_vmap_equals_loop():
         assert _max_rel(batch.final_state.q[i], one.final_state.q) < 1e-12
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_grad_through_a_warm_started_run_matches_central_differences():
     """d(mean MPA pressure)/d(R scale) of one period continued from a fixed state,
     and d/d(initial state) along a direction (scaling the initial flows), vs central

@@ -35,9 +35,11 @@ import numpy as np
 from ..conventions import CONVENTIONS
 from ._common import CommandError, positive_float, positive_int, print_json, to_jsonable
 from ._output import add_out_argument, check_out, claim_resumable_dir, read_marker, write_marker
+from ._progress import Progress, add_quiet_argument
 
 NAME = "bpa"
-HELP = "virtual balloon pulmonary angioplasty: rank all k-lesion treatments of case d"
+HELP = ("virtual balloon pulmonary angioplasty: rank all k-lesion treatments of a CTEPH "
+        "case (a-d, default d)")
 EXAMPLE = "cte-jax bpa --scenario d --k 3 --fixed-periods 2 --out bpa_d/"
 RESUMABLE = True
 """An interrupted search continues from its chunk files when rerun."""
@@ -81,6 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_out_argument(p, required=True,
                      help="output directory; rerunning the same search there resumes it")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_quiet_argument(p)
 
 
 def default_chunk(devices) -> int:
@@ -236,6 +239,9 @@ def run(args: argparse.Namespace) -> int:
     target = _check_out(args, planned_manifest(weights, chunk_size=args.chunk,
                                                n_devices=len(jax.devices()),
                                                settings=search_settings))
+    prog = Progress(NAME, quiet=args.quiet)
+    prog.stage("setup", f"setup: case {args.scenario} with {n} lesions, {len(combos)} "
+               "treatments; building the model and fitting its outlet trees …")
     try:
         cm = scenario(args.scenario, base, lesions, inflow=inflow, steps_per_period=steps,
                       convention=conv, outlet_kind="fast")
@@ -243,6 +249,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     conv_settings = SolverSettings(steps_per_period=steps, max_periods=args.pre_max_periods)
+    prog.line(f"setup: the untreated case {args.scenario} to its periodic state (at most "
+              f"{args.pre_max_periods} periods) …")
     try:
         pre = bpa.pre_treatment_state(plan, conv_settings)
     except ValueError as exc:
@@ -253,6 +261,7 @@ def run(args: argparse.Namespace) -> int:
     geo, lungs = _tissue(args, base)
     perfusion, normo = None, None
     if lungs is not None:
+        prog.line("setup: the normotensive run for the perfusion (KL) baseline …")
         perfusion, normo = bpa.normotensive_baseline(cm, lungs, base_network=geo,
                                                      settings=conv_settings)
         if int(normo.status) != 0:  # its PDF is every treatment's KL reference
@@ -267,8 +276,15 @@ def run(args: argparse.Namespace) -> int:
     fn = bpa.make_batch_metrics(plan, settings, initial=pre.final_state, perfusion=perfusion)
     t_setup = time.perf_counter() - t_start
     out = claim_resumable_dir(target, NAME, ENTRIES)
-    res = run_search(fn, weights, chunk_size=args.chunk, out_dir=out, resume=target.resume,
-                     treatments=combos, settings=search_settings)
+    prog.stage("search", f"search: compiling one chunk of {args.chunk}, then every chunk "
+               f"(results in {out}/chunks, resumable) …")
+    counter = prog.counter(len(combos), "treatments")
+    try:
+        res = run_search(fn, weights, chunk_size=args.chunk, out_dir=out, resume=target.resume,
+                         treatments=combos, settings=search_settings, on_chunk=counter)
+    finally:
+        counter.close()
+    prog.stage("figures", "ranking and figures …")
     criteria = ("mpap", "r_mpa", "kl") if perfusion is not None else ("mpap", "r_mpa")
     base_vals = {c: float(baseline[c]) for c in criteria}
     rk = rank_treatments(res.metrics, base_vals, ok=res.ok, criteria=criteria)
@@ -325,8 +341,9 @@ def run(args: argparse.Namespace) -> int:
         print_json(summary)
     else:
         b = summary["best"].get("score")
-        msg = (f"{weights.shape[0]} treatments, {summary['n_failed']} failed, "
-               f"{res.stats.get('run_s', 0.0):.1f} s search (+{t_setup:.1f} s setup); ")
+        msg = (f"{weights.shape[0]} treatments, {summary['n_failed']} failed; setup "
+               f"{t_setup:.1f} s, compile {res.stats.get('compile_s', 0.0):.1f} s, search "
+               f"{res.stats.get('run_s', 0.0):.1f} s, total {time.perf_counter() - t_start:.1f} s; ")
         if b is not None:
             msg += (f"best by score: lesions {b['lesions']}, mPAP {base_vals['mpap']:.2f} → "
                     f"{b['mpap']:.2f} mmHg")

@@ -13,6 +13,7 @@ from ..conventions import CONVENTIONS
 from ..units import PERIOD
 from ._common import CommandError, positive_float, positive_int, print_json, write_json
 from ._output import add_out_argument, atomic_output_dir, check_out_args
+from ._progress import Progress, add_quiet_argument
 from ._rundir import (
     add_analysis_arguments,
     analyse,
@@ -62,6 +63,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_out_argument(p, help="write summary.json, waveforms.npz, terminals.csv, "
                      "pressure_flow.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_quiet_argument(p)
     add_analysis_arguments(p)
 
 
@@ -205,37 +207,39 @@ def run(args: argparse.Namespace) -> int:
     from ..units import MMHG
 
     check_analysis_arguments(args)
+    if args.lesions and args.scenario is None:
+        raise CommandError("--lesions needs --scenario")
+    prog = Progress(NAME, quiet=args.quiet)
+    prog.stage("setup", "setup: reading the network, building the model and its outlet "
+               "trees …")
     cm = None
     if args.scenario is not None:
         cm, steps = _build_scenario(args)
         model = cm.model
-    elif args.lesions:
-        raise CommandError("--lesions needs --scenario")
     else:
         model, steps = _build(args)
     actx = prepare_analysis(args, model if cm is None else cm.base_model())
-    bar = None
-    if sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(total=args.max_periods + 1, unit="period", file=sys.stderr)
-
-    def progress(k, sse):
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(sse=f"{sse:.2e}")
-
+    jax.block_until_ready(model)
+    prog.stage("compile", f"compile: the solver for {model.n_vessels} vessels, "
+               f"{steps} steps per period …")
+    tol = SolverSettings().tol_mmhg2
+    progress = prog.convergence(args.max_periods, tol)
     settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
                               progress=progress)
     fn = jax.jit(lambda m: simulate(m, settings=settings))
     t0 = time.perf_counter()
     compiled = fn.lower(model).compile()
     t_compile = time.perf_counter() - t0
+    prog.stage("run", f"run: periods until the change per period is below {tol:.0e} "
+               f"mmHg² (at most {args.max_periods}) …")
     t0 = time.perf_counter()
-    sol = jax.block_until_ready(compiled(model))
+    try:
+        sol = jax.block_until_ready(compiled(model))
+    finally:
+        progress.close()
     t_run = time.perf_counter() - t0
-    if bar is not None:
-        bar.close()
+    prog.end_stage()
+    t_setup = prog.marks.get("setup", 0.0)
     lesion_rows = []
     if cm is not None:  # report on the base network's vessels
         lesion_rows = cm.lesion_table(sol)
@@ -258,6 +262,7 @@ def run(args: argparse.Namespace) -> int:
         "converged": bool(sol.converged),
         "status": Status(int(sol.status)).name.lower(),
         "ok": int(sol.status) == 0,
+        "setup_time_s": t_setup,
         "compile_time_s": t_compile,
         "run_time_s": t_run,
         "steps_per_period": steps,
@@ -295,7 +300,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.json:
         print(f"MPA {summary['mpa_systolic_mmHg']:.2f}/{summary['mpa_diastolic_mmHg']:.2f} "
               f"({summary['mpa_mean_mmHg']:.2f}) mmHg, {summary['periods']} periods, "
-              f"status {summary['status']}, run {t_run:.1f} s (+{t_compile:.1f} s compile)")
+              f"status {summary['status']}; setup {t_setup:.1f} s, compile {t_compile:.1f} s, "
+              f"run {t_run:.1f} s")
     del MMHG
     return 0
 

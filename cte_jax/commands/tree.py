@@ -18,23 +18,23 @@ EXAMPLE = "cte-jax tree --r-root 0.13 --z-trm 1e5 --harmonics 8 --convention col
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Register the command's options."""
-    p.add_argument("--r-root", type=float, default=0.1, help="root radius r_root (cm)")
+    p.add_argument("--r-root", type=float, default=0.1, help="root radius r_root (cm); default %(default)s")
     p.add_argument(
         "--k-sa",
         type=float,
         nargs=3,
         metavar=("K1", "K2", "K3"),
         default=(2.5e7, -15.0, 8e5),
-        help="small-artery stiffness k1 (g/cm/s²), k2 (1/cm), k3 (g/cm/s²) of eq. 8",
+        help="small-artery stiffness k1 (g/cm/s²), k2 (1/cm), k3 (g/cm/s²) of eq. 8; default %(default)s",
     )
-    p.add_argument("--z-trm", type=float, default=1e5, help="terminal impedance Z_trm (g/cm⁴/s)")
-    p.add_argument("--alpha", type=float, default=0.88, help="radius scaling α (0 < α < 1)")
-    p.add_argument("--beta", type=float, default=0.68, help="radius scaling β (0 < β ≤ α)")
-    p.add_argument("--r-min", type=float, default=0.00075, help="minimum radius r_min (cm)")
-    p.add_argument("--harmonics", type=int, default=16, help="number of harmonics N (0…N−1)")
-    p.add_argument("--period", type=float, default=PERIOD, help="cardiac period T (s)")
+    p.add_argument("--z-trm", type=float, default=1e5, help="terminal impedance Z_trm (g/cm⁴/s); default %(default)s")
+    p.add_argument("--alpha", type=float, default=0.88, help="radius scaling α (0 < α < 1); default %(default)s")
+    p.add_argument("--beta", type=float, default=0.68, help="radius scaling β (0 < β ≤ α); default %(default)s")
+    p.add_argument("--r-min", type=float, default=0.00075, help="minimum radius r_min (cm); default %(default)s")
+    p.add_argument("--harmonics", type=int, default=16, help="number of harmonics N (0…N−1); default %(default)s")
+    p.add_argument("--period", type=float, default=PERIOD, help="cardiac period T (s); default %(default)s")
     p.add_argument(
-        "--convention", choices=sorted(CONVENTIONS), default="consistent", help="model convention"
+        "--convention", choices=sorted(CONVENTIONS), default="consistent", help="model convention; default %(default)s"
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     add_out_argument(p, help="write impedance.json and impedance.csv there")

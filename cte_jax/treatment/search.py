@@ -335,6 +335,7 @@ def run_search(
     treatments: np.ndarray | None = None,
     results_name: str = RESULTS_CSV,
     settings: Mapping[str, Any] | None = None,
+    on_chunk: Callable[..., None] | None = None,
 ) -> SearchResult:
     """Evaluate `metric_fn` on every treatment, in resumable chunks, over all devices.
 
@@ -364,6 +365,9 @@ def run_search(
         settings: JSON-serialisable description of the physics behind `metric_fn`
             (time step, periods, scenario, …), stored in `search.json`: a resume with
             other settings is refused like one with other weights.
+        on_chunk: Progress callback `f(rows_done, note)` (instead of the tqdm bar):
+            called once before the first chunk with the rows already on disk, then
+            after every chunk computed, `note` naming the failures so far.
 
     Returns:
         A [`SearchResult`][cte_jax.treatment.search.SearchResult]. The CSV has the
@@ -445,7 +449,9 @@ def run_search(
         compiled = traced.lower().compile()
         compile_s = time.perf_counter() - t0
         done_rows = sum(b - a for (a, b), t in zip(bounds, todo) if not t)
-        bar = _progress_bar(progress and writer, n_rows, done_rows)
+        bar = _progress_bar(progress and writer and on_chunk is None, n_rows, done_rows)
+        if on_chunk is not None and writer:
+            on_chunk(done_rows)
         try:
             for i in np.flatnonzero(todo):
                 a, b = bounds[i]
@@ -462,9 +468,12 @@ def run_search(
                 results[i] = out
                 n_computed += b - a
                 n_failed += int((~_failure_mask(out, spec)[1]).sum())
+                done_rows += b - a
                 if bar is not None:
                     bar.update(b - a)
                     bar.set_postfix(failed=n_failed, refresh=False)
+                if on_chunk is not None and writer:
+                    on_chunk(done_rows, f"{n_failed} failed" if n_failed else "")
         finally:
             if bar is not None:
                 bar.close()
