@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -37,3 +38,11 @@ def boileau_dir() -> Path:
 def reference_dir() -> Path:
     """The reference solver outputs directory (skips when absent)."""
     return require(REFERENCE)
+
+
+_PROGRESS = re.compile(r"^\[\s*[0-9.:]+( s)?\] cte-jax ")
+
+
+def error_lines(err: str) -> list[str]:
+    """The lines of a command's stderr that are not progress lines (`[  1.2 s] cte-jax …`)."""
+    return [line for line in err.splitlines() if not _PROGRESS.match(line)]

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import error_lines
 
 from cte_jax import cli
 from cte_jax.analysis.summary import Baseline, key_vessels, load_baseline, run_metrics
@@ -234,7 +235,7 @@ def test_simulate_errors_are_one_line(capsys, tmp_path, runs):
     code = run_cli("simulate", "--network", str(case), "--inflow", inflow,
                    "--lung-points", str(runs["a"].parent / "a" / "lung_points.csv"))  # fmt: skip
     _, err = capsys.readouterr()
-    assert code == 1 and "--centerlines" in err and err.count("\n") == 1
+    assert code == 1 and "--centerlines" in err and len(error_lines(err)) == 1
 
 
 # ------------------------------------------------------------------ export
@@ -410,7 +411,7 @@ def _capture_figures(monkeypatch) -> dict:
 
 def test_simulate_reports_a_failed_run_as_failed(failed_run, runs, capsys):
     out, code, err = failed_run
-    assert code == 1 and err.count("\n") == 1, err
+    assert code == 1 and len(error_lines(err)) == 1, err
     assert "error: the run FAILED (status non_finite) at step 1234 (period 1)" in err
     assert "--dt" in err and str(out) in err
     s = json.loads((out / "summary.json").read_text())
@@ -431,7 +432,7 @@ def test_simulate_reports_a_failed_run_as_failed(failed_run, runs, capsys):
     code = run_cli("simulate", "--network", str(case), "--inflow",
                    str(case.parent.parent / "inflow.dat"), "--baseline", str(out))  # fmt: skip
     _, err = capsys.readouterr()
-    assert code == 1 and "FAILED (status non_finite)" in err and err.count("\n") == 1
+    assert code == 1 and "FAILED (status non_finite)" in err and len(error_lines(err)) == 1
 
 
 def test_report_shows_a_failed_run_as_failed(failed_run, runs, tmp_path, capsys, monkeypatch):

@@ -91,6 +91,7 @@ def test_plan_structure(cm, plan):
     assert sig[v_both] == pytest.approx(0.75) and sig[v_one] == pytest.approx(0.5)
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_weights_zero_is_case_d(cm, plan, single):
     m0 = bpa.treated_model(plan, jnp.zeros(4))
     assert _leaves_equal(m0, cm.model)
@@ -353,6 +354,7 @@ def _single_vs_search(plan, settings, initial, weights, *, chunk_size, perfusion
     return res, worst
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_single_treatment_solution_equals_its_search_member(plan, pre):
     """Warm-started, 3 treatments in chunks of 2 (the last padded), every metric."""
     weights = [[1, 1, 1, 0], [0, 1, 0, 1], [1, 0, 1, 1]]

@@ -13,6 +13,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import error_lines
 
 from cte_jax.case_model import default_lesions
 from cte_jax.cli import main
@@ -64,7 +65,7 @@ def test_scenario_option_errors(capsys, tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("type,vessel,value\nring,99999,0.9\n")
     code, _, err = run_cli(capsys, "simulate", "--scenario", "a", "--lesions", str(bad))
-    assert code == 1 and "99999" in err and err.count("\n") == 1
+    assert code == 1 and "99999" in err and len(error_lines(err)) == 1
     code, _, err = run_cli(capsys, "simulate", "--lesions", str(bad))
     assert code == 1 and "--scenario" in err
     code, _, err = run_cli(capsys, "sweep", "--severities", "0,1.2")

@@ -25,13 +25,14 @@ def test_convergence_reports_change_against_tolerance_not_a_fraction_of_the_cap(
     buf = io.StringIO()
     p = Progress("simulate", stream=buf, tty=False)
     cb = p.convergence(cap=20, tol=1e-3)
-    for k, change in enumerate([5.0, 0.2, 4e-4]):
+    for k, change in enumerate([float("inf"), 0.2, 4e-4], start=1):  # the solver's order
         cb(k, change)
     cb.close()
     lines = buf.getvalue().splitlines()
     assert len(lines) == 3
-    assert "period 3 (at most 20)" in lines[-1] and "below the tolerance" in lines[-1]
-    assert "above the tolerance" in lines[0]
+    assert "period 1 (cap 20): first period" in lines[0]
+    assert "period 2 (cap 20)" in lines[1] and "above the tolerance" in lines[1]
+    assert "period 3 (cap 20)" in lines[-1] and "below the tolerance" in lines[-1]
     assert "%" not in buf.getvalue()  # never "3/21, 14 %"
 
 

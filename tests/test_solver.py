@@ -170,6 +170,7 @@ def test_total_volume_balance():
 # ------------------------------------------------------------------ convergence loop
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_periodic_convergence_rule_matches_fixed_periods():
     """The while-loop stops at the first period whose SSE < tol, plus one more."""
     model = small_model()
@@ -228,6 +229,7 @@ def test_vmap_equals_loop_and_compiles_once():
     assert len(traces) == 1
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_grad_matches_central_differences():
     """d(mean MPA mid pressure)/d(k3, one radius, outlet R2) vs central FD (1e-4)."""
     net = small_network()
@@ -396,6 +398,7 @@ def test_courant_number_growing_during_the_run_is_flagged():
         assert np.all(np.isfinite(np.asarray(leaf)))
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_diverging_member_is_flagged_others_unaffected():
     """A member with a huge inflow collapses (status ≠ OK) but stays finite; the
     others equal their single runs."""

@@ -80,8 +80,10 @@ class Progress:
     def convergence(self, cap: int, tol: float, unit: str = "mmHg²") -> Any:
         """A callback `f(period, change)` for `SolverSettings(progress=...)`.
 
-        Shows periods done and the last change against `tol`, never a fraction of
-        `cap` (the loop usually stops earlier).
+        `period` counts from 1 (the solver's convention); `change` is the periodic
+        convergence measure (inf for the first period). Shows periods done and the
+        last change against `tol`, never a fraction of `cap` (the loop usually stops
+        earlier, one period after the test first passes).
         """
         state: dict[str, Any] = {"bar": None, "t": time.perf_counter()}
 
@@ -91,9 +93,12 @@ class Progress:
             now = time.perf_counter()
             per = now - state["t"]
             state["t"] = now
-            below = "below" if change < tol else "above"
-            text = (f"period {k + 1} (at most {cap}): change {change:.2e} {unit}, {below} "
-                    f"the tolerance {tol:.1e}; {per:.1f} s per period")
+            if change == float("inf"):  # the first period has nothing to compare with
+                how = "first period"
+            else:
+                below = "below" if change < tol else "above"
+                how = f"change {change:.2e} {unit}, {below} the tolerance {tol:.1e}"
+            text = f"period {k} (cap {cap}): {how}; {per:.1f} s per period"
             if self.tty:
                 if state["bar"] is None:
                     from tqdm import tqdm
