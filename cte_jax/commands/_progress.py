@@ -85,20 +85,21 @@ class Progress:
         last change against `tol`, never a fraction of `cap` (the loop usually stops
         earlier, one period after the test first passes).
         """
-        state: dict[str, Any] = {"bar": None, "t": time.perf_counter()}
+        state: dict[str, Any] = {"bar": None, "t": None}
 
         def callback(k: int, change: float) -> None:
             if self.quiet:
                 return
             now = time.perf_counter()
-            per = now - state["t"]
+            # the first period's time is unknown here (the run began after the compile)
+            per = "" if state["t"] is None else f"; {now - state['t']:.1f} s per period"
             state["t"] = now
             if change == float("inf"):  # the first period has nothing to compare with
                 how = "first period"
             else:
                 below = "below" if change < tol else "above"
                 how = f"change {change:.2e} {unit}, {below} the tolerance {tol:.1e}"
-            text = f"period {k} (cap {cap}): {how}; {per:.1f} s per period"
+            text = f"period {k} (cap {cap}): {how}{per}"
             if self.tty:
                 if state["bar"] is None:
                     from tqdm import tqdm

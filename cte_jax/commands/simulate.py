@@ -231,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
     compiled = fn.lower(model).compile()
     t_compile = time.perf_counter() - t0
     prog.stage("run", f"run: periods until the change per period is below {tol:.0e} "
-               f"mmHg² (at most {args.max_periods}) …")
+               f"mmHg² (cap --max-periods {args.max_periods}) …")
     t0 = time.perf_counter()
     try:
         sol = jax.block_until_ready(compiled(model))
