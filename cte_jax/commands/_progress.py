@@ -21,6 +21,18 @@ def _clock(seconds: float) -> str:
     return f"{s // 60}:{s % 60:02d}" if s >= 60 else f"{seconds:.1f} s"
 
 
+def _with_close(callback: Any, state: dict[str, Any]) -> Any:
+    """Give a progress callback a `close()` that ends its tqdm bar (if one was opened)."""
+
+    def close() -> None:
+        if state["bar"] is not None:
+            state["bar"].close()
+            state["bar"] = None
+
+    callback.close = close
+    return callback
+
+
 class Progress:
     """Progress reporting of one command.
 
@@ -112,13 +124,7 @@ class Progress:
             else:
                 self.line(text)
 
-        def close() -> None:
-            if state["bar"] is not None:
-                state["bar"].close()
-                state["bar"] = None
-
-        callback.close = close  # type: ignore[attr-defined]
-        return callback
+        return _with_close(callback, state)
 
     # ------------------------------------------------------------------ counted work
 
@@ -160,13 +166,7 @@ class Progress:
             self.line(f"{done}/{total} {unit} ({100.0 * done / total:.0f} %), "
                       f"ETA {_clock(eta) if eta == eta else '?'}{extra}")
 
-        def close() -> None:
-            if state["bar"] is not None:
-                state["bar"].close()
-                state["bar"] = None
-
-        callback.close = close  # type: ignore[attr-defined]
-        return callback
+        return _with_close(callback, state)
 
 
 def add_quiet_argument(p: Any) -> None:
