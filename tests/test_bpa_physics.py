@@ -291,7 +291,7 @@ def test_cli_search_resumes_to_the_same_csv(tmp_path):
     combos.write_text("lesion_1,lesion_2\n0,1\n1,2\n2,3\n")
     out = tmp_path / "bpa"
     argv = ["--network", str(case_dir), "--inflow", str(qin), "--k", "2", "--combos",
-            str(combos), "--chunk", "2", "--dt", str(0.85 / 12288), "--fixed-periods", "1",
+            str(combos), "--chunk", "2", "--dt", str(0.85 / 12288), "--periods", "1",
             "--pre-max-periods", "3", "--out", str(out)]  # fmt: skip
     assert _cli(argv) == 0
     csv1 = (out / "bpa_results.csv").read_text()

@@ -307,7 +307,7 @@ from cte_jax.commands import sweep
 sweep._base = lambda args: (small_base(), LESIONS, parametric_inflow(), "consistent")
 """
 BPA_ARGS = ["bpa", "--k", "2", "--chunk", "1", "--cpu-devices", "1", "--dt", repr(0.85 / 4096),
-            "--fixed-periods", "1", "--pre-max-periods", "2", "--no-figures"]  # fmt: skip
+            "--periods", "1", "--pre-max-periods", "2", "--no-figures"]  # fmt: skip
 COMBOS = "lesion_1,lesion_2\n0,1\n1,2\n2,3\n0,3\n"
 
 
@@ -480,3 +480,16 @@ def test_bpa_sigint_at_random_points_resumes_to_the_same_csv(tmp_path):
         assert rerun.returncode == 0, rerun.stderr
         assert (out / "bpa_results.csv").read_text() == expected, point
         assert not [p for p in out.rglob("*") if ".tmp-" in p.name or ".old-" in p.name]
+
+
+def test_old_option_spelling_is_accepted_with_one_deprecation_line(capsys):
+    from cte_jax.commands import bpa
+
+    p = __import__("argparse").ArgumentParser()
+    bpa.add_arguments(p)
+    new = p.parse_args(["--periods", "3", "--out", "x"])
+    assert capsys.readouterr().err == ""
+    old = p.parse_args(["--fixed-periods", "3", "--out", "x"])
+    assert old.fixed_periods == new.fixed_periods == 3
+    err = capsys.readouterr().err
+    assert err == "cte-jax: note: --fixed-periods is deprecated and will be removed; use --periods\n"

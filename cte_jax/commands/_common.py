@@ -61,3 +61,16 @@ def positive_float(text: str) -> float:
     if not (value > 0 and math.isfinite(value)):
         raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
     return value
+
+
+def deprecated(convert, old: str, new: str):
+    """argparse type for an old spelling kept for one release: converts like `convert`
+    and prints one deprecation line on stderr."""
+
+    def parse(text: str):
+        print(f"cte-jax: note: {old} is deprecated and will be removed; use {new}",
+              file=sys.stderr)
+        return convert(text)
+
+    parse.__name__ = getattr(convert, "__name__", "value")
+    return parse

@@ -33,14 +33,21 @@ from pathlib import Path
 import numpy as np
 
 from ..conventions import CONVENTIONS
-from ._common import CommandError, positive_float, positive_int, print_json, to_jsonable
+from ._common import (
+    CommandError,
+    deprecated,
+    positive_float,
+    positive_int,
+    print_json,
+    to_jsonable,
+)
 from ._output import add_out_argument, check_out, claim_resumable_dir, read_marker, write_marker
 from ._progress import Progress, add_quiet_argument
 
 NAME = "bpa"
 HELP = ("virtual balloon pulmonary angioplasty: rank all k-lesion treatments of a CTEPH "
         "case (a-d, default d)")
-EXAMPLE = "cte-jax bpa --scenario d --k 3 --fixed-periods 2 --out bpa_d/"
+EXAMPLE = "cte-jax bpa --scenario d --k 3 --periods 2 --out bpa_d/"
 RESUMABLE = True
 """An interrupted search continues from its chunk files when rerun."""
 
@@ -70,8 +77,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cap of each treatment's warm-started convergence loop (default 10)")
     p.add_argument("--pre-max-periods", type=positive_int, default=20,
                    help="cap of the untreated (pre-treatment) run's convergence loop (default 20)")
-    p.add_argument("--fixed-periods", type=positive_int, default=None,
-                   help="run exactly this many warm-started periods per treatment instead")
+    p.add_argument("--periods", dest="fixed_periods", type=positive_int, default=None,
+                   metavar="P",
+                   help="run exactly P warm-started periods per treatment instead of the "
+                   "convergence loop (the vocabulary of every command: --periods fixed, "
+                   "--max-periods converge)")
+    p.add_argument("--fixed-periods", dest="fixed_periods", metavar="P",
+                   type=deprecated(positive_int, "--fixed-periods", "--periods"),
+                   help=argparse.SUPPRESS)
     p.add_argument("--convention", choices=sorted(CONVENTIONS), default=None,
                    help="model convention (default: colebank2021 for a reference "
                    "directory, consistent otherwise)")
