@@ -186,6 +186,20 @@ def test_budget_cap_is_respected():
     assert "max_evaluations" in res.message
 
 
+def test_progress_reports_every_evaluation_and_the_best_value():
+    n = 12
+    prm = saturation_params(2, n)
+    seen = []
+    res = select_lesions(_saturation, K, n, args=prm, max_evaluations=22,
+                         progress=lambda n_obj, n_grad, best: seen.append((n_obj, n_grad, best)))
+    counts = [c for c, _, _ in seen]
+    assert counts == sorted(counts) and counts[-1] == res.n_objective_evals
+    assert seen[-1][1] == res.n_gradient_evals
+    bests = [b for _, _, b in seen]
+    assert all(b2 <= b1 for b1, b2 in zip(bests, bests[1:]))  # the best so far never rises
+    assert bests[-1] <= res.objective + 1e-12
+
+
 def test_baselines_counts():
     n = 12
     J = saturation_problem(2, n)

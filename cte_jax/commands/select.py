@@ -32,6 +32,7 @@ import numpy as np
 
 from ._common import CommandError, positive_int, print_json, write_json
 from ._output import add_out_argument, atomic_output_dir, check_out_args
+from ._progress import Progress, add_quiet_argument
 from .sensitivity import add_model_arguments, build_models
 
 NAME = "select"
@@ -83,6 +84,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_out_argument(p, help="write selection.json, trajectory.csv, candidates.csv, "
                      "selection.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_quiet_argument(p)
 
 
 def treatment_objective(w, args):
@@ -143,6 +145,9 @@ def run(args: argparse.Namespace) -> int:
     if args.objective.get("kl", 0.0) and args.network is not None:
         raise CommandError("kl in --objective needs lung tissue: only the built-in network has it")
     t0 = time.perf_counter()
+    prog = Progress(NAME, quiet=args.quiet)
+    prog.stage("setup", f"setup: case {args.scenario}, the treatment plan and the untreated "
+               "metrics …")
     cm, _, settings, info = build_models(args, baseline=False)
     n = len(cm.case.lesions)
     if not 0 < args.k < n:
@@ -163,13 +168,24 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     t_setup = time.perf_counter() - t0
     method = "scp" if args.method == "gradient" else args.method
+    prog.stage("select", f"select: {method}, k = {args.k} of {n} lesions (the first "
+               "evaluations compile) …")
+    t_last = [time.perf_counter()]
+
+    def report(n_obj: int, n_grad: int, best: float) -> None:
+        now = time.perf_counter()
+        prog.line(f"evaluation {n_obj} ({n_grad} with gradient): best objective so far "
+                  f"{best:.6g}; {now - t_last[0]:.1f} s since the last")
+        t_last[0] = now
+
     if method == "exhaustive":
         res = exhaustive_search(treatment_objective, args.k, n, args=oargs, batch_size=32,
                                 gradient_cost=args.gradient_cost)
     else:
         res = select_lesions(treatment_objective, args.k, n, method=method, args=oargs,
                              gradient_cost=args.gradient_cost,
-                             max_evaluations=args.max_evaluations)
+                             max_evaluations=args.max_evaluations, progress=report)
+    prog.end_stage()
     labels = cm.case.base_network.topology.labels
     chosen = [{"index": i, "type": cm.case.lesions[i].kind,
                "vessel": labels[cm.case.lesions[i].vessel]} for i in res.indices]

@@ -266,8 +266,10 @@ class _Oracle:
         args: Any,
         batch: bool,
         max_evaluations: int | None,
+        progress: Callable[[int, int, float], None] | None = None,
     ) -> None:
         self.n = n
+        self.progress = progress
         self.objective = objective
         self.args = args
         self.batch = batch
@@ -321,7 +323,14 @@ class _Oracle:
             f = math.inf
         self._values[key] = f
         self._grads[key] = g
+        self._report()
         return f, g
+
+    def _report(self) -> None:
+        """Host-side progress: evaluations so far, of which gradients, best value."""
+        if self.progress is not None:
+            best = min(self._values.values(), default=math.inf)
+            self.progress(self.n_obj, self.n_grad, best)
 
     def values(self, ws: np.ndarray) -> np.ndarray:
         ws = np.atleast_2d(np.asarray(ws, dtype=np.float64))
@@ -349,6 +358,7 @@ class _Oracle:
                 v = float(v) if np.isfinite(v) else math.inf
                 self._values[key] = v
                 out[idx] = v
+            self._report()
         return out
 
 
@@ -736,6 +746,7 @@ def select_lesions(
     max_evaluations: int | None = None,
     batch: bool = True,
     solver: str | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
 ) -> SelectionResult:
     """Choose k of n lesions minimising a differentiable objective.
 
@@ -780,6 +791,8 @@ def select_lesions(
             the best candidate so far is returned and `message` says so.
         batch: Evaluate candidate sets together with `jax.vmap` (else a loop).
         solver: cvxpy solver for the subproblems (default `cp.HIGHS`).
+        progress: Host callback `f(n_evaluations, n_gradients, best_value)` after
+            every objective evaluation or batch (for progress output; not traced).
 
     Returns:
         A [`SelectionResult`][cte_jax.treatment.select.SelectionResult].
@@ -810,7 +823,8 @@ def select_lesions(
             raise ValueError(f"{name} must be a non-negative integer, got {value}")
     if max_evaluations is not None and max_evaluations < 1:
         raise ValueError(f"max_evaluations must be >= 1, got {max_evaluations}")
-    oracle = _Oracle(objective, n, args=args, batch=batch, max_evaluations=max_evaluations)
+    oracle = _Oracle(objective, n, args=args, batch=batch, max_evaluations=max_evaluations,
+                     progress=progress)
     candidates: list[Candidate] = []
 
     def best() -> tuple[tuple[int, ...], float]:
