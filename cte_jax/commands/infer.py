@@ -47,6 +47,7 @@ import numpy as np
 
 from ._common import CommandError, positive_int, print_json, write_json
 from ._output import add_out_argument, atomic_output_dir, check_out_args
+from ._progress import Progress, add_quiet_argument
 from .sensitivity import add_model_arguments, build_models
 
 NAME = "infer"
@@ -103,6 +104,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "residual variance")
     add_out_argument(p, help="write fit.csv, covariance.csv, fit.json, fit.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_quiet_argument(p)
 
 
 def select_parameters(ps, tokens):
@@ -172,6 +174,9 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"unknown parameter {t!r}; groups are {', '.join(GROUPS)}")
         groups.add(g)
     t0 = time.perf_counter()
+    prog = Progress(NAME, quiet=args.quiet)
+    prog.stage("setup", f"setup: case {args.scenario}, the fitted parameters and the start "
+               "predictions …")
     cm, _, settings, info = build_models(args, baseline=False)
     try:
         ps = case_parameters(cm, sorted(groups), steps_per_period=info["steps_per_period"])
@@ -206,8 +211,11 @@ def run(args: argparse.Namespace) -> int:
                                f"{np.shape(pred0[name])} (--samples sets the waveform length)")
     t_build = time.perf_counter() - t0
     t1 = time.perf_counter()
+    prog.stage("fit", f"fit: Levenberg–Marquardt over {len(idx)} parameters, at most "
+               f"{args.max_steps} steps (each a forward-mode Jacobian of the runs) …")
     res = fit(residual, np.asarray(theta0), bounds=(np.asarray(lo), np.asarray(hi)),
               max_steps=int(args.max_steps), scale_covariance=not args.known_sigma)
+    prog.end_stage()
     t_fit = time.perf_counter() - t1
     pred = {k: np.asarray(v) for k, v in predict(jnp.asarray(res.theta)).items()}
     split = targets.split(res.residuals)

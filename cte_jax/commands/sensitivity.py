@@ -22,6 +22,7 @@ import numpy as np
 from ..conventions import CONVENTIONS
 from ._common import CommandError, positive_float, positive_int, print_json, write_json
 from ._output import add_out_argument, atomic_output_dir, check_out_args
+from ._progress import Progress, add_quiet_argument
 
 NAME = "sensitivity"
 HELP = "gradients of mPAP, R_MPA, KL and every FFR w.r.t. lesion, wall, tree and radius parameters"
@@ -76,6 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_out_argument(p, help="write sensitivity.csv, jacobian.csv, normalised.csv, "
                      "summary.json, sensitivity.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_quiet_argument(p)
 
 
 def settings_from(args, inflow):
@@ -141,11 +143,17 @@ def run(args: argparse.Namespace) -> int:
     from ..sensitivity import SensitivityProblem, case_parameters
 
     t0 = time.perf_counter()
+    prog = Progress(NAME, quiet=args.quiet)
+    prog.stage("setup", f"setup: case {args.scenario} and its parameters "
+               f"({', '.join(args.params)}) …")
     cm, bl, settings, info = build_models(args, baseline=not args.no_kl)
     ps = case_parameters(cm, args.params, steps_per_period=info["steps_per_period"])
     prob = SensitivityProblem(ps, settings, bl)
     t_build = time.perf_counter() - t0
+    prog.stage("jacobian", f"jacobian: {ps.size} parameters, {args.mode} mode over "
+               f"{settings.fixed_periods} periods (one compilation, then one run) …")
     res = prob.jacobian(mode=args.mode)
+    prog.end_stage()
     labels = cm.case.base_network.topology.labels
     lesion_info = [{"index": i, "type": les.kind, "vessel": labels[les.vessel],
                     "value": les.value} for i, les in enumerate(cm.case.lesions)]

@@ -19,6 +19,7 @@ import numpy as np
 from ..conventions import CONVENTIONS
 from ._common import CommandError, positive_float, positive_int, print_json, write_json
 from ._output import add_out_argument, atomic_output_dir, check_out_args
+from ._progress import Progress, add_quiet_argument
 
 NAME = "sweep"
 HELP = "lesion severity sweeps (paper Fig. 2): mean MPA pressure and FFR of every lesion"
@@ -72,6 +73,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-periods", type=positive_int, default=20, help="cap of the convergence loop")
     add_out_argument(p, help="write sweep_ring.csv, sweep_web.csv, summary.json, sweep.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_quiet_argument(p)
 
 
 def _base(args):
@@ -126,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
                      "steps_per_period": steps, "sweeps": {}}
     results = {}
     kinds = ("ring", "web") if args.only is None else (args.only,)
+    prog = Progress(NAME, quiet=args.quiet)
     for kind in kinds:
         sub = tuple(les for les in lesions if les.kind == kind)
         if not sub:
@@ -133,12 +136,16 @@ def run(args: argparse.Namespace) -> int:
         index = [i for i, les in enumerate(lesions) if les.kind == kind]
         values = sev if kind == "ring" else kp
         t0 = time.perf_counter()
+        prog.stage(f"setup {kind}", f"setup: case {args.scenario} with its {len(sub)} {kind} "
+                   "lesions …")
         cm = scenario(args.scenario, base, sub, inflow=inflow, steps_per_period=steps,
                       convention=conv, outlet_kind=args.outlet)
         jax.block_until_ready(cm.model)
         t_build = time.perf_counter() - t0
         traces = []
         t0 = time.perf_counter()
+        prog.stage(f"sweep {kind}", f"sweep: {values.size} {kind} values as one batch "
+                   f"(compile, then at most {args.max_periods} periods) …")
         res = jax.block_until_ready(
             lesion_sweep(cm.model, values, kind=kind, settings=settings,
                          on_trace=traces.append)
