@@ -105,3 +105,34 @@ def test_tree_cli_matches_reference(capsys, reference_dir):
     assert (r["n_segments"], r["alpha_max"], r["beta_max"]) == (
         ref["n_tree_vessels"][i], ref["alpha_max"][i], ref["beta_max"][i],
     )  # fmt: skip
+
+
+def test_every_help_example_parses_and_names_files_that_exist():
+    """The example of each command's --help parses as written, and every file it names
+    (a path with a suffix, other than the outputs) is in the repository."""
+    import shlex
+    from pathlib import Path
+
+    from cte_jax.cli import COMMANDS, _load, build_parser
+
+    root = Path(__file__).resolve().parents[1]
+    parser = build_parser()
+    for name in COMMANDS:
+        argv = shlex.split(_load(name).EXAMPLE)
+        assert argv[:2] == ["cte-jax", name], argv
+        args = parser.parse_args(argv[1:])
+        for opt in ("targets", "combos", "lesions", "inflow"):
+            f = getattr(args, opt, None)
+            if f is not None and not f.startswith("../shared/"):
+                assert (root / f).is_file(), f"{name}: --{opt} {f} is not shipped"
+
+
+def test_shipped_targets_file_is_read():
+    from pathlib import Path
+
+    from cte_jax.commands.infer import read_targets
+    from cte_jax.sensitivity import TARGET_NAMES
+
+    meas, params = read_targets(Path(__file__).resolve().parents[1] / "examples" / "targets_case_d.json")
+    assert set(meas) <= set(TARGET_NAMES) and params == {}
+    assert all(float(sigma) > 0 for _, sigma in meas.values())

@@ -52,7 +52,7 @@ from .sensitivity import add_model_arguments, build_models
 
 NAME = "infer"
 HELP = "fit parameters (e.g. Z_trm and k3 per region, lesion severities) to measurements"
-EXAMPLE = ("cte-jax infer --scenario d --targets targets.json "
+EXAMPLE = ("cte-jax infer --scenario d --targets examples/targets_case_d.json "
            "--params z_trm,k3_sa --periods 6 --out fit/")
 
 
