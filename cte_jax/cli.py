@@ -18,6 +18,7 @@ import warnings
 import zipfile
 from collections.abc import Iterator, Sequence
 
+from .commands import _interrupt, _output
 from .commands._common import CommandError
 
 COMMANDS = (
@@ -63,31 +64,21 @@ EXIT_INTERRUPTED = 130
 """Exit status after SIGINT or SIGTERM (128 + SIGINT, the shell's convention)."""
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread so that cleanup runs as for Ctrl-C."""
-
-
-def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
-    raise Terminated()
-
-
 def _one_line_warning(message, category, filename, lineno, line=None):  # noqa: ARG001
     return f"warning: {message}\n"
 
 
 @contextlib.contextmanager
 def _cli_environment() -> Iterator[None]:
-    """SIGTERM as an interrupt and warnings as one line, restored afterwards."""
-    main_thread = threading.current_thread() is threading.main_thread()
-    old_term = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
+    """SIGINT/SIGTERM as recorded interrupts (`_interrupt`) and warnings as one line,
+    restored afterwards."""
     old_fmt = warnings.formatwarning
     warnings.formatwarning = _one_line_warning
     try:
-        yield
+        with _interrupt.installed():
+            yield
     finally:
         warnings.formatwarning = old_fmt
-        if main_thread:
-            signal.signal(signal.SIGTERM, old_term)
 
 
 def _end_startup_handler() -> None:
@@ -114,14 +105,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     name = f"cte-jax {args.command}"
+    _output.INSTALLED.clear()
     with _cli_environment():
         try:
-            return int(args._run(args) or 0)
+            code = int(args._run(args) or 0)
+            if _interrupt.pending() is None:
+                return code
+            # the interrupt was swallowed after the last checkpoint: the work is done
+            raise KeyboardInterrupt
         except KeyboardInterrupt:
-            mod = _load(args.command)
-            how = ("rerun the same command to resume" if getattr(mod, "RESUMABLE", False)
-                   else "nothing was written")
-            print(f"{name}: interrupted; {how}", file=sys.stderr)
+            print(f"{name}: interrupted; {_interrupted_how(args.command)}", file=sys.stderr)
             return EXIT_INTERRUPTED
         except (CommandError, ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
             print(f"{name}: error: {_one_line(exc)}", file=sys.stderr)
@@ -144,6 +137,16 @@ def entry(argv: Sequence[str] | None = None) -> None:
         sys.stderr.flush()
         os._exit(code)
     sys.exit(code)
+
+
+def _interrupted_how(command: str) -> str:
+    """What an interrupted command leaves behind, for its last line."""
+    if _output.INSTALLED:
+        done = ", ".join(str(p) for p in _output.INSTALLED)
+        return f"{done} had already been written in full"
+    if getattr(_load(command), "RESUMABLE", False):
+        return "rerun the same command to resume"
+    return "nothing was written"
 
 
 def _one_line(exc: BaseException) -> str:

@@ -473,8 +473,11 @@ def test_bpa_sigint_at_random_points_resumes_to_the_same_csv(tmp_path):
                 proc.kill()
         if interrupted:
             assert proc.returncode == 130, err
-            assert err.strip().splitlines()[-1] == (
-                "cte-jax bpa: interrupted; rerun the same command to resume"), err
+            # SIGINT sent in the last instant, after the output was in place, is
+            # reported as such (and the rerun below is then a plain resume)
+            assert err.strip().splitlines()[-1] in (
+                "cte-jax bpa: interrupted; rerun the same command to resume",
+                f"cte-jax bpa: interrupted; {out} had already been written in full"), err
             assert "Traceback" not in err
         rerun = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True)
         assert rerun.returncode == 0, rerun.stderr

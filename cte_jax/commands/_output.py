@@ -39,11 +39,15 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+from . import _interrupt
 from ._common import CommandError
 
 RUN_MARKER = "cte-jax-run.json"
 """Marker file every command writes into its output directory."""
 MARKER_FORMAT = "cte-jax-run/1"
+
+INSTALLED: list[Path] = []
+"""Output directories moved into place by this process (for the interrupt message)."""
 
 __all__ = [
     "MARKER_FORMAT",
@@ -339,8 +343,10 @@ def atomic_output_dir(
     try:
         os.chmod(tmp, _umask_mode())
         yield tmp
+        _interrupt.check()  # an interrupt swallowed by a callback still stops the swap
         write_marker(tmp, command)
         _install(tmp, check_out(out, overwrite=overwrite, option=option))
+        INSTALLED.append(target.path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -15,6 +15,8 @@ import sys
 import time
 from typing import Any, TextIO
 
+from . import _interrupt
+
 
 def _clock(seconds: float) -> str:
     s = int(round(seconds))
@@ -66,7 +68,11 @@ class Progress:
     # ------------------------------------------------------------------ plain lines
 
     def line(self, text: str) -> None:
-        """One timestamped line (elapsed time since the command started)."""
+        """One timestamped line (elapsed time since the command started).
+
+        Also a checkpoint: an interrupt swallowed by a callback is raised here.
+        """
+        _interrupt.check()
         if self.quiet:
             return
         self.stream.write(f"[{_clock(time.perf_counter() - self.t0):>7}] cte-jax "
@@ -136,6 +142,7 @@ class Progress:
                                  "bar": None}
 
         def callback(done: int, note: str = "") -> None:
+            _interrupt.check()
             if self.quiet:
                 return
             now = time.perf_counter()
