@@ -102,7 +102,7 @@ def _narrowed_run(out: Path, baseline: Path) -> None:
     write_run_outputs(out, ctx, sol, res, summary)
     write_json(out / "summary.json", summary)
     np.savez(
-        out / "waveforms.npz", t_s=np.asarray(sol.t), p_mmHg=p, q_ml_s=np.asarray(sol.q),
+        out / "waveforms.npz", t_s=np.asarray(sol.t), p_mmHg=p, q_mls=np.asarray(sol.q),
         A_cm2=np.asarray(sol.area),
     )  # fmt: skip
 

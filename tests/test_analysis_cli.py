@@ -155,7 +155,7 @@ def test_reflection_and_wss_match_the_saved_waveforms(runs):
     s = json.loads((runs["b"] / "summary.json").read_text())
     w = np.load(runs["b"] / "waveforms.npz")
     m = np.load(runs["b"] / "model.npz")
-    p, q, a = w["p_mmHg"][:, 1, :3], w["q_ml_s"][:, 1, :3], w["A_cm2"][:, 1, :3]
+    p, q, a = w["p_mmHg"][:, 1, :3], w["q_mls"][:, 1, :3], w["A_cm2"][:, 1, :3]
     r = np.asarray(
         reflection_index(p * MMHG, q, a, m["area0_cm2"][:3], m["ehr_dyn_cm2"][:3],
                          convention=COLEBANK2021)
@@ -222,6 +222,18 @@ def test_run_metrics_without_tissue_notes_and_baseline_fallback(runs):
     assert key_vessels(rd.network) == {"mpa": 0, "lpa": 1, "rpa": 2}
 
 
+def test_a_run_written_with_the_old_flow_name_is_still_read(runs, tmp_path):
+    """`waveforms.npz` called flow `q_ml_s` before 0.2; such runs load unchanged."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(runs["a"], old)
+    with np.load(old / "waveforms.npz") as z:
+        arrays = {("q_ml_s" if k == "q_mls" else k): z[k] for k in z.files}
+    np.savez(old / "waveforms.npz", **arrays)
+    np.testing.assert_array_equal(load_run(old).q, load_run(runs["a"]).q)
+
+
 def test_simulate_errors_are_one_line(capsys, tmp_path, runs):
     case = make_case(tmp_path / "c", tissue=False)
     inflow = str(case.parent.parent / "inflow.dat")
@@ -272,7 +284,7 @@ def test_export_round_trips_through_meshio(runs, tmp_path):
         f"network_{k:05d}.vtu" for k in (0, 256, 512, 768)
     ]
     m = meshio.read(series / "network_00256.vtu")
-    np.testing.assert_allclose(np.asarray(m.point_data["q_mls"])[first], w["q_ml_s"][256, 0],
+    np.testing.assert_allclose(np.asarray(m.point_data["q_mls"])[first], w["q_mls"][256, 0],
                                rtol=1e-12)  # fmt: skip
     assert index["files"][1]["time"] == pytest.approx(float(w["t_s"][256]))
     with (csv_dir / "waveforms.csv").open() as fh:

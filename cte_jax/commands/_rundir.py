@@ -6,7 +6,7 @@ read one). A run directory holds:
 | file | contents |
 |---|---|
 | `summary.json` | scalar results and metrics (see `cte_jax.analysis.summary`) |
-| `waveforms.npz` | `t_s` [S], `p_mmHg`, `q_ml_s`, `A_cm2` [S, 3 (inlet, mid, outlet), V]; p is the reported pressure (with the convention's print offset) |
+| `waveforms.npz` | `t_s` [S], `p_mmHg`, `q_mls`, `A_cm2` [S, 3 (inlet, mid, outlet), V]; p is the reported pressure (with the convention's print offset) |
 | `terminals.csv` | per terminal: label, mean flow (ml/s), mean/min/max outlet pressure (mmHg) |
 | `model.npz` | what later commands need of the model: topology (daughters, terminals, labels), L, r0, A0, Eh/r0, grid, convention fields, ρ, μ, T, 3D geometry when known |
 | `analysis.npz` | terminal mean flows and fractions; with tissue: points, assignment, PDF grid and PDF (and the baseline's PDF) |
@@ -453,8 +453,13 @@ def load_run(run_dir: str | Path, label: str | None = None) -> RunData:
     summary = read_json_file(d / "summary.json")
     if not isinstance(summary, dict):
         raise CommandError(f"{d / 'summary.json'}: not a JSON object; rerun `cte-jax simulate`")
-    w = read_npz_file(d / "waveforms.npz", ("t_s", "p_mmHg", "q_ml_s", "A_cm2"))
-    t, p, q, a = (w[k] for k in ("t_s", "p_mmHg", "q_ml_s", "A_cm2"))
+    w = read_npz_file(d / "waveforms.npz", ("t_s", "p_mmHg", "A_cm2"))
+    if "q_mls" not in w and "q_ml_s" in w:  # the name before 0.2 (runs stay readable)
+        w["q_mls"] = w.pop("q_ml_s")
+    if "q_mls" not in w:
+        raise CommandError(f"{d / 'waveforms.npz'}: damaged or truncated (no q_mls array); "
+                           "rerun the run")
+    t, p, q, a = (w[k] for k in ("t_s", "p_mmHg", "q_mls", "A_cm2"))
     m = read_npz_file(d / "model.npz", ("daughters", "length_cm", "radius_cm", "terminals",
                                         "labels", "points_per_cm", "convention"))
     an: dict[str, np.ndarray] = {}

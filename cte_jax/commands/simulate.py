@@ -284,7 +284,7 @@ def run(args: argparse.Namespace) -> int:
         if out is not None:
             write_run_outputs(out, actx, sol, analysis, summary)
             write_json(out / "summary.json", summary)
-            np.savez(out / "waveforms.npz", t_s=np.asarray(sol.t), p_mmHg=p, q_ml_s=q, A_cm2=a)
+            np.savez(out / "waveforms.npz", t_s=np.asarray(sol.t), p_mmHg=p, q_mls=q, A_cm2=a)
             rows = ["vessel_id,mean_flow_ml_s,mean_p_mmHg,min_p_mmHg,max_p_mmHg"]
             for t in topo.terminals:
                 rows.append(f"{topo.labels[t]},{qm[2, t]:.8g},{p[:, 2, t].mean():.8g},"
