@@ -357,7 +357,7 @@ def test_report_writes_its_files(runs, tmp_path, capsys):
     assert [r["run"] for r in rows] == ["base", "narrowed"] == [r["run"] for r in printed]
     sb = json.loads((runs["b"] / "summary.json").read_text())
     assert float(rows[1]["reflection_lpa"]) == pytest.approx(sb["reflection"]["lpa"], rel=1e-12)
-    assert abs(float(rows[0]["kl_vs_first"])) <= 1e-12
+    assert float(rows[0]["kl_vs_first"]) == 0.0  # the first run against itself, exactly
     # B's own baseline is A, on the same grid: the two KL columns agree
     assert float(rows[1]["kl_vs_first"]) == pytest.approx(sb["kl_divergence"], rel=1e-12)
     md = (out / "metrics.md").read_text()

@@ -113,11 +113,14 @@ def kl_against_first(runs: list[RunData]) -> list[float | None]:
             and first.pdf_grid.shape == rd.pdf_grid.shape
             and np.allclose(first.pdf_grid, rd.pdf_grid)
         )  # fmt: skip
-        out.append(
-            float(kl_divergence(jnp.asarray(first.pdf), jnp.asarray(rd.pdf),
-                                jnp.asarray(first.pdf_grid)))
-            if ok else None
-        )  # fmt: skip
+        if not ok:
+            out.append(None)
+        elif rd is first:
+            out.append(0.0)  # exactly, not the quadrature's ±1e-30
+        else:
+            kl = float(kl_divergence(jnp.asarray(first.pdf), jnp.asarray(rd.pdf),
+                                     jnp.asarray(first.pdf_grid)))
+            out.append(max(kl, 0.0))  # D ≥ 0 (Gibbs); a negative value is rounding
     return out
 
 
