@@ -203,6 +203,22 @@ def test_verbose_logs_every_step_from_inside_the_loop(capfd):
     assert all("Loss on this step" in ln for ln in lines)
 
 
+def test_progress_reports_each_evaluation_with_its_cost():
+    """One call per residual evaluation of the solve, numbered from 1, with ½‖r‖²;
+    the last cost is that of the returned fit, and the result is unchanged."""
+    data = noisy(0)
+    seen = []
+    r = fit(residual, THETA0, bounds=(LOWER, UPPER), args=data, max_steps=5,
+            progress=lambda k, c: seen.append((k, c)))
+    plain = fit(residual, THETA0, bounds=(LOWER, UPPER), args=data, max_steps=5)
+    np.testing.assert_array_equal(r.theta, plain.theta)
+    assert [k for k, _ in seen] == list(range(1, len(seen) + 1))
+    assert len(seen) >= r.num_steps
+    assert seen[0][1] == pytest.approx(0.5 * float(np.sum(np.asarray(residual(
+        jnp.asarray(THETA0), data)) ** 2)), rel=1e-12)
+    assert min(c for _, c in seen) == pytest.approx(r.cost, rel=1e-9)
+
+
 def test_active_bound_is_respected_and_flagged():
     upper = UPPER.copy()
     upper[2] = 1.5  # true C = 2 lies outside

@@ -146,7 +146,7 @@ def test_select_finds_the_exhaustive_optimum_and_gradients_are_finite(small_case
 
 
 @pytest.mark.slow
-def test_infer_recovers_known_parameters_within_uncertainty(small_case, tmp_path):
+def test_infer_recovers_known_parameters_within_uncertainty(small_case, tmp_path, capsys):
     """Synthetic targets (mean/sys/dia MPA pressure, waveform, LPA split) from the model at
     a known ring severity and Z_trm of the unobstructed trees, with noise; the fit
     recovers them within 3 reported standard errors.
@@ -194,3 +194,7 @@ def test_infer_recovers_known_parameters_within_uncertainty(small_case, tmp_path
     assert np.all(np.abs(start - truth) > 2 * se)
     fitj = json.loads((out / "fit.json").read_text())
     assert fitj["converged"] and set(fitj["targets"]) == set(sig)
+    # one progress line per Levenberg–Marquardt evaluation, numbered from 1
+    evals = [ln for ln in capsys.readouterr().err.splitlines() if ": evaluation " in ln]
+    assert evals and ": evaluation 1 (at most" in evals[0]
+    assert len(evals) >= fitj["steps"]

@@ -67,12 +67,15 @@ class Progress:
 
     # ------------------------------------------------------------------ plain lines
 
-    def line(self, text: str) -> None:
+    def line(self, text: str, *, checkpoint: bool = True) -> None:
         """One timestamped line (elapsed time since the command started).
 
-        Also a checkpoint: an interrupt swallowed by a callback is raised here.
+        Also a checkpoint: an interrupt swallowed by a callback is raised here — except
+        with `checkpoint=False`, for lines written from inside a running computation
+        (a `jax.debug.callback`), where an exception would not reach the command.
         """
-        _interrupt.check()
+        if checkpoint:
+            _interrupt.check()
         if self.quiet:
             return
         self.stream.write(f"[{_clock(time.perf_counter() - self.t0):>7}] cte-jax "
@@ -128,7 +131,7 @@ class Progress:
                 state["bar"].update(1)
                 state["bar"].set_postfix_str(f"change {change:.2e} {unit} (tol {tol:.1e})")
             else:
-                self.line(text)
+                self.line(text, checkpoint=False)  # called from inside the solver
 
         return _with_close(callback, state)
 

@@ -213,8 +213,13 @@ def run(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     prog.stage("fit", f"fit: Levenberg–Marquardt over {len(idx)} parameters, at most "
                f"{args.max_steps} steps (each a forward-mode Jacobian of the runs) …")
+    def step_line(k: int, cost: float) -> None:
+        prog.line(f"evaluation {k} (at most {args.max_steps} steps): cost ½‖r‖² = {cost:.6g}",
+                  checkpoint=False)  # called from inside the jitted solve
+
     res = fit(residual, np.asarray(theta0), bounds=(np.asarray(lo), np.asarray(hi)),
-              max_steps=int(args.max_steps), scale_covariance=not args.known_sigma)
+              max_steps=int(args.max_steps), scale_covariance=not args.known_sigma,
+              progress=None if args.quiet else step_line)
     prog.end_stage()
     t_fit = time.perf_counter() - t1
     pred = {k: np.asarray(v) for k, v in predict(jnp.asarray(res.theta)).items()}

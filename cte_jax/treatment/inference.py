@@ -387,6 +387,7 @@ def _solve(
     max_steps: int,
     step_jacobian: str,
     verbose: bool,
+    progress: Callable[[Array], None] | None = None,
 ) -> tuple[Array, Any, Array]:
     def r_of(u, ctx):
         tr, a = ctx
@@ -394,8 +395,12 @@ def _solve(
 
     def fn(u, a):
         if step_jacobian == "dense":
-            return _dense_jvp_residual(r_of, u, (transform, a))
-        return r_of(u, (transform, a))
+            r = _dense_jvp_residual(r_of, u, (transform, a))
+        else:
+            r = r_of(u, (transform, a))
+        if progress is not None:
+            jax.debug.callback(progress, 0.5 * jnp.sum(r**2))
+        return r
 
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
     sol = optx.least_squares(fn, solver, u0, args, max_steps=max_steps, throw=False)
@@ -427,6 +432,7 @@ def fit(
     rcond: float = 1e-10,
     step_jacobian: Literal["dense", "linearize"] = "dense",
     verbose: bool = False,
+    progress: Callable[[int, float], None] | None = None,
 ) -> FitResult:
     """Bounded nonlinear least squares with Gauss–Newton (Laplace) uncertainty.
 
@@ -466,6 +472,10 @@ def fit(
             steps up to rounding.
         verbose: Print optimistix's per-step log (step, accepted steps, loss, step
             size, iterate u) from inside the jitted loop, to follow a long fit.
+        progress: Host callback `f(evaluation, cost)` after each residual evaluation
+            of the solve (one per Levenberg–Marquardt step, accepted or not; cost =
+            ½‖r‖²), for progress lines; it is a static argument (a new function
+            compiles the solve anew).
 
     Returns:
         A [`FitResult`][cte_jax.treatment.inference.FitResult]. A fit that did not
@@ -493,9 +503,17 @@ def fit(
             f"step_jacobian must be 'dense' or 'linearize', got {step_jacobian!r}"
         )
     u0 = transform.to_unconstrained(th0)
+    host = None
+    if progress is not None:
+        count = [0]
+
+        def host(cost):
+            count[0] += 1
+            progress(count[0], float(cost))
+
     u, result, steps = _solve(
         residual_fn, transform, u0, args, float(rtol), float(atol), int(max_steps),
-        step_jacobian, bool(verbose),
+        step_jacobian, bool(verbose), host,
     )
     converged = bool(result == optx.RESULTS.successful)
     message = "" if converged else optx.RESULTS[result]
