@@ -453,7 +453,23 @@ def _lesion_loss(model: Model, kind: str, dt: float) -> RingLoss | WebLoss | Non
 
 
 # ----------------------------------------------------------------------------------
-# The step
+# The step: named stages, each a short pure function (issue 22 item 5).
+#
+# One time step n → n+1 is, in order,
+#   1. `_richtmyer_half_step`: flux R and source S at the nodes, U at the half points
+#      i+½ (n+½), and R, S there;
+#   2. `_richtmyer_full_step`: U^{n+1} at every interior node;
+#   3. `_inlet_update`: prescribed inflow at the root inlet;
+#   4. `_junction_update`: flow conservation + pressure continuity (eqs. 9–10, with
+#      the lesion losses of eqs. 11–13) at every junction, batched by kind;
+#   5. `_outlet_update`: outgoing characteristic + q = a p + b of the outlet (RCR,
+#      structured-tree convolution eq. 23 or its pole–residue form), then the
+#      outlet's own state;
+#   6. `_step_status` / `_advance_or_freeze`: finite, A > 0, Newton residuals; a
+#      failed state stays frozen (`_check_cfl` runs once per sample).
+# `_make_step` composes them; the loop-invariant coefficients are computed once per
+# run (`_grid_coefficients`, `_outlet_ends`, `_junction_groups`). All units cgs:
+# q ml/s, A cm², p dyn/cm², t s, x cm.
 
 
 class _State(eqx.Module):
@@ -472,297 +488,600 @@ class _State(eqx.Module):
     max_cfl: Array
 
 
-def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
+# -- pointwise physics --------------------------------------------------------------
+
+
+def _flux_coefficients(a0: Array, ehr: Array, rho: float) -> tuple[Array, Array]:
+    """(kb, kb0) of B(A) = kb·A^{3/2} − kb0, the pressure part of the momentum flux.
+
+    B(A) = ∫ (A/ρ) ∂p/∂A dA with p of eq. 7 is (4/(9ρ))(Eh/r0)(A^{3/2}/√A0 − A0), so
+    kb = (4/9)(Eh/r0)/(ρ√A0) (cm^{3/2}·cm/s² … units of B are cm⁴/s²) and
+    kb0 = (4/9)(Eh/r0)A0/ρ. Loop invariants: computed once per run, since the step
+    is bound by the divisions and square roots over all grid points.
+    """
+    k = (4.0 / 9.0) * ehr / rho
+    return k / jnp.sqrt(a0), k * a0
+
+
+def _elastic_pressure(a: Array, a0: Array, ehr: Array) -> Array:
+    """p − p0 = (4/3)(Eh/r0)(√(A/A0) − 1) (eq. 7; dyn/cm² from A, A0 in cm², Eh/r0 in dyn/cm²)."""
+    return (4.0 / 3.0) * ehr * (jnp.sqrt(a / a0) - 1.0)
+
+
+def _wave_speed(a: Array, a0: Array, ehr: Array, rho: float) -> Array:
+    """c = √((A/ρ) ∂p/∂A) = √((2/3)(Eh/r0)/ρ · √(A/A0)) (cm/s), from eq. 7 (cf. eq. 25)."""
+    return jnp.sqrt((2.0 / 3.0) * ehr / rho * jnp.sqrt(a / a0))
+
+
+def _friction_source(q: Array, a: Array, fv: Array, fb: Array) -> Array:
+    """S = −(f_v + f_b √A) q/A (cm³/s², the right-hand side of eq. 4).
+
+    f_v (cm²/s) and f_b (cm/s) split the boundary-layer friction 2πνR/δ of eq. 4
+    into its A-independent and √A parts (`Model.friction_*`).
+    """
+    return -(fv + fb * jnp.sqrt(a)) * q / a
+
+
+def _flux_and_source(
+    q: Array, a: Array, kb: Array, kb0: Array, fv: Array, fb: Array
+) -> tuple[Array, Array]:
+    """Momentum flux R₂ = q²/A + B(A) (cm⁴/s²) and source S (eq. 4) at (q, A).
+
+    The same quantities as `_flux_coefficients` and `_friction_source`, written with
+    one division and one square root per point (u = q/A, √A shared).
+    """
+    sa = jnp.sqrt(a)
+    u = q / a
+    return q * u + (kb * a * sa - kb0), -(fv + fb * sa) * u
+
+
+# -- loop-invariant coefficients ----------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _Grid:
+    """Loop-invariant coefficients on every node (`*n`) and every pair (i, i+1) (`*h`).
+
+    Half points sit on every pair of consecutive nodes, including the pairs that
+    straddle two vessels (`pair_ok` False, held at rest): the half and full steps are
+    then contiguous slices, whose reverse-mode transposes are pads instead of the
+    scatter-adds of index gathers. A pair's parameters are its left node's vessel's.
+    """
+
+    a0n: Array  # A0 per node (cm²)
+    thn: Array  # θ = Δt/h per node (s/cm)
+    kbn: Array  # flux coefficients per node (see `_flux_coefficients`)
+    kb0n: Array
+    fvn: Array  # friction per node
+    fbn: Array
+    kcn: Array  # c² = kc √A, kc = (2/3)(Eh/r0)/(ρ√A0) per node (the CFL check)
+    a0h: Array  # the same per pair
+    thh: Array
+    kbh: Array
+    kb0h: Array
+    fvh: Array
+    fbh: Array
+    pair_ok: Array  # the pair lies inside one vessel
+    thi: Array  # θ at the interior nodes 1 … N−2
+
+
+def _grid_coefficients(model: Model, lay: _Layout, dt: float) -> _Grid:
+    """Per-node and per-pair coefficients of the interior scheme (untapered vessels)."""
     rho = model.rho
-    period = model.inflow.period
-    n_per = settings.steps_per_period
-    dt = period / n_per
     nv = jnp.asarray(lay.node_vessel)
     a0_v = model.network.area0
-    h_v = model.grid_spacing()
-    th_v = dt / h_v
+    th_v = dt / model.grid_spacing()
     ehr_v = model.ehr
     fv_v, fb_v = model.friction_viscous, model.friction_boundary
-    # Per node and per half point parameters (untapered vessels).
     a0n, ehrn, thn, fvn, fbn = (x[nv] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
-    # Half points on every pair (i, i+1) of consecutive nodes, including the pairs that
-    # straddle two vessels (masked to a rest state): the half and full steps are then
-    # contiguous slices, whose reverse-mode transposes are pads instead of the
-    # scatter-adds of index gathers. Pair parameters are those of the left node's vessel.
     pv = jnp.asarray(lay.node_vessel[:-1])
     pair_ok = jnp.asarray(lay.node_vessel[:-1] == lay.node_vessel[1:])
     a0h, ehrh, thh, fvh, fbh = (x[pv] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
-    thi = thn[1:-1]
-
-    # Loop-invariant coefficients of the flux on all nodes / half points, computed once
-    # per run: B(A) = kb·A^{3/2} − kb0 with kb = (4/9)(Eh/r0)/(ρ√A0), kb0 = (4/9)(Eh/r0)A0/ρ
-    # (the step is bound by the divisions and square roots over the ~3400 points).
-    def flux_coef(a0, ehr):
-        k = (4.0 / 9.0) * ehr / rho
-        return k / jnp.sqrt(a0), k * a0
-
-    kbn, kb0n = flux_coef(a0n, ehrn)
-    kbh, kb0h = flux_coef(a0h, ehrh)
-    # Wave speed c = √(kc √A), kc = (2/3)(Eh/r0)/(ρ√A0) (the CFL check).
+    kbn, kb0n = _flux_coefficients(a0n, ehrn, rho)
+    kbh, kb0h = _flux_coefficients(a0h, ehrh, rho)
     kcn = (2.0 / 3.0) * ehrn / (rho * jnp.sqrt(a0n))
-    root = lay.root
-    f_in = int(lay.first[root])
-    h_in = f_in  # the pair (f_in, f_in + 1)
+    return _Grid(
+        a0n=a0n, thn=thn, kbn=kbn, kb0n=kb0n, fvn=fvn, fbn=fbn, kcn=kcn,
+        a0h=a0h, thh=thh, kbh=kbh, kb0h=kb0h, fvh=fvh, fbh=fbh,
+        pair_ok=pair_ok, thi=thn[1:-1],
+    )  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class _OutletEnds:
+    """Terminal vessels' last (`last`) and second-to-last (`prev`) nodes and parameters."""
+
+    last: Array
+    prev: Array
+    a0: Array
+    ehr: Array
+    theta: Array
+    fv: Array
+    fb: Array
+
+
+def _outlet_ends(model: Model, lay: _Layout, dt: float) -> _OutletEnds:
+    """The terminal nodes and their vessels' A0, Eh/r0, θ = Δt/h and friction."""
     term = jnp.asarray(lay.terminals)
     t_last = jnp.asarray(lay.last[lay.terminals])
-    t_prev = t_last - 1
-    a0t, ehrt, tht, fvt, fbt = (x[term] for x in (a0_v, ehr_v, th_v, fv_v, fb_v))
-    samples = model.inflow.samples
+    th_v = dt / model.grid_spacing()
+    a0t, ehrt, tht, fvt, fbt = (
+        x[term]
+        for x in (
+            model.network.area0, model.ehr, th_v, model.friction_viscous,
+            model.friction_boundary,
+        )  # fmt: skip
+    )
+    return _OutletEnds(t_last, t_last - 1, a0t, ehrt, tht, fvt, fbt)
+
+
+@dataclasses.dataclass(frozen=True)
+class _JunctionGroup:
+    """One batch of junctions of a kind (see `_Group`) with its branches' parameters."""
+
+    nodes: Array  # [J, B] boundary node of each branch
+    halves: Array  # [J, B] adjacent interior half point (pair index)
+    sign: Array  # [B] +1 parent, −1 daughters
+    a0: Array  # [J, B] per branch vessel
+    ehr: Array
+    theta: Array
+    fv: Array
+    fb: Array
+    loss: RingLoss | WebLoss | None  # lesion loss (eqs. 11–13), None for a plain junction
+    iters: int  # Newton iterations
+
+
+def _junction_groups(
+    model: Model, settings: SolverSettings, lay: _Layout, dt: float
+) -> tuple[_JunctionGroup, ...]:
+    """The layout's junction groups with their vessels' parameters and lesion losses."""
+    th_v = dt / model.grid_spacing()
+    groups = []
+    for g in lay.groups:
+        vs = jnp.asarray(g.vessels)
+        groups.append(
+            _JunctionGroup(
+                nodes=jnp.asarray(g.nodes),
+                halves=jnp.asarray(g.halves),
+                sign=jnp.asarray(g.sign),
+                a0=model.network.area0[vs],
+                ehr=model.ehr[vs],
+                theta=th_v[vs],
+                fv=model.friction_viscous[vs],
+                fb=model.friction_boundary[vs],
+                loss=_lesion_loss(model, g.kind, dt),
+                iters=settings.junction_iters if g.kind == "plain" else settings.lesion_iters,
+            )
+        )
+    return tuple(groups)
+
+
+# -- 1. and 2.: interior scheme (eqs. 3–4) ------------------------------------------
+
+
+def _richtmyer_half_step(
+    q: Array, a: Array, grid: _Grid, dt: float
+) -> tuple[Array, Array, Array, Array]:
+    """Richtmyer predictor at every pair: (q, A, R₂, S) at i+½, time n+½.
+
+    Discretises eqs. 3–4, U_t + R_x = S with U = (A, q), R = (q, R₂):
+
+        U_{i+½} = (U_i + U_{i+1})/2 − (θ/2)(R_{i+1} − R_i) + (Δt/4)(S_i + S_{i+1}),
+
+    θ = Δt/h (s/cm). Pairs straddling two vessels are held at rest (A0, q = 0) so
+    that their unused fluxes stay finite, also for reverse mode.
+    """
+    r2, s2 = _flux_and_source(q, a, grid.kbn, grid.kb0n, grid.fvn, grid.fbn)
+    ah = 0.5 * (a[:-1] + a[1:]) - 0.5 * grid.thh * (q[1:] - q[:-1])
+    qh = (0.5 * (q[:-1] + q[1:]) - 0.5 * grid.thh * (r2[1:] - r2[:-1])
+          + 0.25 * dt * (s2[:-1] + s2[1:]))  # fmt: skip
+    ah = jnp.where(grid.pair_ok, ah, grid.a0h)
+    qh = jnp.where(grid.pair_ok, qh, 0.0)
+    r2h, s2h = _flux_and_source(qh, ah, grid.kbh, grid.kb0h, grid.fvh, grid.fbh)
+    return qh, ah, r2h, s2h
+
+
+def _richtmyer_full_step(
+    q: Array, a: Array, qh: Array, r2h: Array, s2h: Array, grid: _Grid, dt: float
+) -> tuple[Array, Array]:
+    """Lax–Wendroff corrector: (q, A) at n+1 on every node from its two half points.
+
+        U^{n+1}_i = U_i − θ (R_{i+½} − R_{i−½}) + (Δt/2)(S_{i+½} + S_{i−½})
+
+    (eqs. 3–4). The end nodes of the packed array, and every vessel end, are
+    overwritten afterwards by the inlet, junction and outlet conditions; the end
+    nodes are returned unchanged here.
+    """
+    a_int = a[1:-1] - grid.thi * (qh[1:] - qh[:-1])
+    q_int = q[1:-1] - grid.thi * (r2h[1:] - r2h[:-1]) + 0.5 * dt * (s2h[1:] + s2h[:-1])
+    an = jnp.concatenate([a[:1], a_int, a[-1:]])
+    qn = jnp.concatenate([q[:1], q_int, q[-1:]])
+    return qn, an
+
+
+# -- 3. inflow ----------------------------------------------------------------------
+
+
+def _inflow_at(n: Array, samples: Array, steps_per_period: int) -> Array:
+    """Prescribed MPA inflow q_in(t_n) (ml/s): periodic linear interpolation of the samples.
+
+    Exact integer index arithmetic: t_n = n·T/n_per, sample position t_n·K/T =
+    n·K/n_per, so no rounding of t accumulates over many periods.
+    """
     k_in = samples.shape[0]
+    num = n * k_in
+    i0 = num // steps_per_period
+    w = (num - i0 * steps_per_period).astype(float) / steps_per_period
+    i0 = jnp.mod(i0, k_in)
+    return (1.0 - w) * samples[i0] + w * samples[jnp.mod(i0 + 1, k_in)]
+
+
+def _inlet_update(
+    qn: Array, an: Array, a: Array, qh: Array, q_in_old: Array, q_in_new: Array,
+    node: int, theta: Array,
+) -> tuple[Array, Array]:  # fmt: skip
+    """Root inlet: q^{n+1} = q_in(t_{n+1}); A^{n+1} from eq. 3 with a ghost half flux.
+
+    The ghost flux q_g at i = −½ is chosen so that the two half-point flows average
+    to the boundary flows, (q_g + q_{½})/2 = (q_in^n + q_in^{n+1})/2; then
+    A^{n+1} = A^n − θ (q_{½} − q_g) (θ = Δt/h of the root vessel, s/cm). `node` is
+    the root's first node, which is also the index of its first pair.
+    """
+    q_ghost = q_in_new + q_in_old - qh[node]
+    an = an.at[node].set(a[node] - theta * (qh[node] - q_ghost))
+    qn = qn.at[node].set(q_in_new)
+    return qn, an
+
+
+# -- 4. junctions (eqs. 9–13) -------------------------------------------------------
+
+
+def _dynamic_pressure(q: Array, a: Array, rho: float) -> Array:
+    """½ρu² (dyn/cm²) at (q, A), u = q/A: the offset of total-pressure continuity."""
+    u = q / a
+    return 0.5 * rho * u * u
+
+
+def _solve_junction_group(
+    g: _JunctionGroup,
+    q: Array,
+    a: Array,
+    half: tuple[Array, Array, Array, Array],
+    guess: tuple[Array, Array, Array],
+    *,
+    rho: float,
+    dt: float,
+    total_pressure: bool,
+    implicit: bool,
+    stop_rtol: float,
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """One group's junctions by Newton ([`solve_junctions`][cte_jax.junctions.solve_junctions]).
+
+    Flow conservation (eq. 10) and pressure continuity (eq. 9) — static pressure, or
+    total pressure p + ½ρu² with ½ρu² lagged at time n (`Convention.junction_pressure`)
+    — with the ring / web loss of eqs. 11–13 between parent and daughters at a lesion
+    junction. `half` = (q, A, R₂, S) at the half points (n+½), `guess` = the previous
+    step's (P, P½, (Q, Q½)). Returns solve_junctions' (q, A, P, P½, residual, Q).
+    """
+    qh, ah, r2h, s2h = half
+    p_guess, ph_guess, q_guess = guess
+    q_old, a_old = q[g.nodes], a[g.nodes]
+    offset = _dynamic_pressure(q_old, a_old, rho) if total_pressure else None
+    return solve_junctions(
+        q_old=q_old,
+        a_old=a_old,
+        q_half=qh[g.halves],
+        a_half=ah[g.halves],
+        r2_half=r2h[g.halves],
+        s_half=s2h[g.halves],
+        theta=g.theta,
+        sign=g.sign,
+        a0=g.a0,
+        ehr=g.ehr,
+        fv=g.fv,
+        fb=g.fb,
+        rho=rho,
+        dt=dt,
+        p_guess=p_guess,
+        ph_guess=ph_guess,
+        n_iter=g.iters,
+        loss=g.loss,
+        q_guess=None if g.loss is None else q_guess,
+        offset=offset,
+        implicit=implicit,
+        stop_rtol=stop_rtol,
+    )
+
+
+def _junction_update(
+    qn: Array,
+    an: Array,
+    st: _State,
+    half: tuple[Array, Array, Array, Array],
+    groups: tuple[_JunctionGroup, ...],
+    **solve: Any,
+) -> tuple[Array, Array, tuple[Array, ...], tuple[Array, ...], tuple[Array, ...], Array]:
+    """Every junction group solved and written into (qn, an).
+
+    Returns (qn, an, P per group, P½ per group, (Q, Q½) per group, largest flow
+    residual in ml/s); `solve` are the keyword options of `_solve_junction_group`.
+    """
+    jp, jph, jq, jres = [], [], [], jnp.zeros(())
+    for g, guess in zip(groups, zip(st.jp, st.jph, st.jq, strict=True), strict=True):
+        q1, a1, p_sol, ph_sol, res, q_sol = _solve_junction_group(
+            g, st.q, st.a, half, guess, **solve
+        )
+        qn = qn.at[g.nodes].set(q1)
+        an = an.at[g.nodes].set(a1)
+        jp.append(p_sol)
+        jph.append(ph_sol)
+        jq.append(q_sol)
+        jres = jnp.maximum(jres, jnp.max(res))
+    return qn, an, tuple(jp), tuple(jph), tuple(jq), jres
+
+
+# -- 5. outlets ---------------------------------------------------------------------
+
+
+def _outlet_characteristic(
+    q: Array, a: Array, ends: _OutletEnds, rho: float
+) -> tuple[Array, Array, Array, Array, Array]:
+    """Outgoing characteristic at the outlets: values at its foot x_R = L − (u + c)Δt.
+
+    Along dx/dt = u + c the Riemann variable carries (q, A, c) and the friction term
+    h_p = S/(c − u) (eq. 4 projected on the characteristic); they are linearly
+    interpolated between the last two nodes at the foot, (u + c)θ of an interval
+    back (θ = Δt/h). Returns (q_R, A_R, h_{p,R}, c_R, u_R) (ml/s, cm², cm²/s, cm/s,
+    cm/s).
+    """
+    ql, qm, al, am = q[ends.last], q[ends.prev], a[ends.last], a[ends.prev]
+    cl, cm = _wave_speed(al, ends.a0, ends.ehr, rho), _wave_speed(am, ends.a0, ends.ehr, rho)
+    ul, um = ql / al, qm / am
+    hpl = _friction_source(ql, al, ends.fv, ends.fb) / (cl - ul)
+    hpm = _friction_source(qm, am, ends.fv, ends.fb) / (cm - um)
+    ch = (ul + cl) * ends.theta
+    q_r = ql - (ql - qm) * ch
+    a_r = al - (al - am) * ch
+    c_r = cl - (cl - cm) * ch
+    hp_r = hpl - (hpl - hpm) * ch
+    return q_r, a_r, hp_r, c_r, q_r / a_r
+
+
+def _outlet_residual(x, ca, cb, w, q_r, a_r, hp_r, a0, ehr, p0, *, dt: float):
+    """Residual F(A) of the outlet condition and dF/dA at outlet area x = A^{n+1}.
+
+    The characteristic relation A^{n+1} − A_R + (q^{n+1} − q_R)/(c_R − u_R) =
+    h_{p,R} Δt with the outlet's q^{n+1} = a p^{n+1} + b (`ca`, `cb`; p = p0 + eq. 7,
+    dyn/cm²) and w = c_R − u_R (cm/s). F in cm², dF/dA dimensionless.
+    """
+    p_tot = p0 + (4.0 / 3.0) * ehr * (jnp.sqrt(x / a0) - 1.0)
+    f = x + (ca * p_tot + cb - q_r) / w - a_r - hp_r * dt
+    return f, 1.0 + ca * (2.0 / 3.0) * ehr / jnp.sqrt(x * a0) / w
+
+
+def _outlet_newton(args: tuple, x: Array, *, dt: float, n_iter: int) -> Array:
+    """`n_iter` Newton iterations on `_outlet_residual` from x (cm²)."""
+    for _ in range(n_iter):
+        f, df = _outlet_residual(x, *args, dt=dt)
+        x = x - f / df
+    return x
+
+
+def _outlet_tangent(x: Array, args: tuple, args_dot: tuple, *, dt: float) -> Array:
+    """Implicit-function tangent ẋ = −(∂F/∂args · args_dot)/(dF/dA) at the root x.
+
+    A failed solve (non-finite or zero slope, flagged by the residual check) passes
+    no derivative on.
+    """
+    (f, df), (f_dot, _) = jax.jvp(
+        lambda a: _outlet_residual(x, *a, dt=dt), (args,), (args_dot,)
+    )
+    ok = jnp.isfinite(f) & jnp.isfinite(df) & (df != 0.0)
+    return jnp.where(ok, -f_dot, 0.0) / jnp.where(ok, df, 1.0)
+
+
+def _outlet_update(
+    qn: Array,
+    an: Array,
+    st: _State,
+    ctx: Any,
+    ends: _OutletEnds,
+    outlet: Any,
+    oconst: Any,
+    p0: Any,
+    *,
+    rho: float,
+    dt: float,
+    n_iter: int,
+    implicit: bool,
+) -> tuple[Array, Array, Any, Any, Array]:
+    """Outlets: characteristic + q = a p + b solved for A^{n+1}, then the outlet's state.
+
+    The outlet (RCR Windkessel, or the structured-tree admittance as the
+    convolution of eq. 23 or its pole–residue filter) gives q^{n+1} = a p^{n+1} + b
+    (`Outlet.affine`); a scalar Newton per outlet solves it with the outgoing
+    characteristic (`_outlet_residual`). Returns (qn, an, the outlet's new step
+    state, its accumulated block term, the largest residual relative to A0).
+    """
+    q_r, a_r, hp_r, c_r, u_r = _outlet_characteristic(st.q, st.a, ends, rho)
+    n = st.step
+    ca, cb = outlet.affine(oconst, ctx, st.outlet, n, dt)
+    args = (ca, cb, c_r - u_r, q_r, a_r, hp_r, ends.a0, ends.ehr, p0)
+    solve = functools.partial(_outlet_newton, dt=dt, n_iter=n_iter)
+    tangent = functools.partial(_outlet_tangent, dt=dt)
+    x = _root(solve, tangent, args, st.a[ends.last], implicit)
+    p_out = p0 + _elastic_pressure(x, ends.a0, ends.ehr)
+    q_out = ca * p_out + cb
+    ores = jnp.max(jnp.abs(_outlet_residual(x, *args, dt=dt)[0]) / ends.a0)
+    an = an.at[ends.last].set(x)
+    qn = qn.at[ends.last].set(q_out)
+    out_new = outlet.update(oconst, ctx, st.outlet, p_out, q_out, n, dt)
+    dacc = outlet.accumulate(oconst, p_out, n)
+    return qn, an, out_new, dacc, ores
+
+
+# -- 6. run-time checks -------------------------------------------------------------
+
+
+def _step_status(
+    qn: Array, an: Array, jres: Array, ores: Array, q_scale: Array, newton_rtol: float
+) -> Array:
+    """Status code of a new state: NON_FINITE, NEGATIVE_AREA, NEWTON_RESIDUAL or OK.
+
+    Finite with A > 0 in one reduction (a marker 1e300 where A ≤ 0, inf where a
+    value is non-finite); the junction flow residual (ml/s) is compared with
+    `newton_rtol` × the inflow scale, the outlet's (relative to A0) with `newton_rtol`.
+    """
+    fin_i = jnp.isfinite(qn) & jnp.isfinite(an)
+    worst = jnp.max(jnp.where(fin_i, jnp.where(an > 0, 0.0, 1e300), jnp.inf))
+    finite = worst < jnp.inf
+    positive = worst < 1e300
+    newton_bad = (jres > newton_rtol * q_scale) | (ores > newton_rtol)
+    newton_bad = newton_bad | ~jnp.isfinite(jres) | ~jnp.isfinite(ores)
+    return jnp.where(
+        ~finite,
+        Status.NON_FINITE,
+        jnp.where(
+            ~positive,
+            Status.NEGATIVE_AREA,
+            jnp.where(newton_bad, Status.NEWTON_RESIDUAL, Status.OK),
+        ),
+    ).astype(jnp.int32)
+
+
+def _advance_or_freeze(st: _State, new: _State, code: Array, dacc: Any) -> tuple[_State, Any]:
+    """The new state if the old and the new are OK, else the old values (first failure wins).
+
+    Status, failed step and the residual maxima record the failing step too (they
+    say why it failed); the fields of the state proper and the outlet's block term
+    `dacc` stay at the last good step, so a failed batch member stays finite.
+    """
+    was_ok = st.status == Status.OK
+    now_ok = was_ok & (code == Status.OK)
+    new = dataclasses.replace(
+        new,
+        status=jnp.where(was_ok, code, st.status),
+        failed_step=jnp.where(was_ok & (code != Status.OK), new.step, st.failed_step),
+        max_jres=jnp.where(was_ok, jnp.maximum(st.max_jres, new.max_jres), st.max_jres),
+        max_ores=jnp.where(was_ok, jnp.maximum(st.max_ores, new.max_ores), st.max_ores),
+    )
+    frozen = jax.tree_util.tree_map(
+        lambda a, b: jnp.where(now_ok, a, b),
+        (new.q, new.a, new.outlet, new.jp, new.jph, new.jq),
+        (st.q, st.a, st.outlet, st.jp, st.jph, st.jq),
+    )
+    dacc = jax.tree_util.tree_map(lambda d: jnp.where(now_ok, d, 0.0), dacc)
+    return eqx.tree_at(lambda s: (s.q, s.a, s.outlet, s.jp, s.jph, s.jq), new, frozen), dacc
+
+
+def _check_cfl(st: _State, grid: _Grid, cfl_max: float) -> _State:
+    """Courant number (|u| + c)Δt/h of the state, checked once per sample.
+
+    Evaluated every step it was ~5 % of the step (three square roots and a
+    division per node); the CFL instability of Lax–Wendroff grows over many
+    steps, so a violation is still caught, at the end of the sample in which
+    it starts, on a state that is finite with A > 0 (that is checked every step).
+    c = √(kc √A) as in `_wave_speed`.
+    """
+    a = jnp.where(st.a > 0, st.a, grid.a0n)
+    cfl = jnp.max((jnp.abs(st.q / a) + jnp.sqrt(grid.kcn * jnp.sqrt(a))) * grid.thn)
+    cfl = jnp.where(jnp.isfinite(cfl), cfl, 0.0)
+    was_ok = st.status == Status.OK
+    bad = was_ok & (cfl > cfl_max)
+    return dataclasses.replace(
+        st,
+        status=jnp.where(bad, jnp.int32(Status.CFL_VIOLATED), st.status),
+        failed_step=jnp.where(bad, st.step, st.failed_step),
+        max_cfl=jnp.where(was_ok, jnp.maximum(st.max_cfl, cfl), st.max_cfl),
+    )
+
+
+# -- composition --------------------------------------------------------------------
+
+
+def _rest_state(
+    grid: _Grid, groups: tuple[_JunctionGroup, ...], outlet: Any, p0: Any, n_per: int,
+    block: int,
+) -> _State:  # fmt: skip
+    """The cold start: A = A0, q = 1e-12 ml/s (not 0: u = q/A stays differentiable)."""
+    a = grid.a0n
+    q = jnp.full_like(a, 1e-12)
+    jp = tuple(jnp.zeros(g.nodes.shape[0]) for g in groups)
+    bstate, sstate = outlet.init_state(p0, n_per, block)
+    return _State(
+        q=q,
+        a=a,
+        outlet=sstate,
+        outlet_block=bstate,
+        jp=jp,
+        jph=jp,
+        jq=tuple(jnp.zeros((2, g.nodes.shape[0])) for g in groups),
+        step=jnp.zeros((), jnp.int64),
+        status=jnp.zeros((), jnp.int32),
+        failed_step=jnp.full((), -1, jnp.int64),
+        max_jres=jnp.zeros(()),
+        max_ores=jnp.zeros(()),
+        max_cfl=jnp.zeros(()),
+    )
+
+
+def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
+    """The step and its companions: (step, init, record, dt, begin, end, acc_zero, check_cfl).
+
+    `step(state, ctx) -> (state, outlet block term)` is one time step (stages 1–6
+    above); `init()` the rest state; `record(state)` the probe values (p, q, A) at
+    (inlet, midpoint, outlet) of every vessel; `begin`/`end` the outlet's block
+    hooks; `check_cfl` the once-per-sample Courant check.
+    """
+    if (lay.rings, lay.webs) != _lesion_sites(model):
+        raise ValueError("the layout's lesion sites differ from the model's (use _layout(topo, *_lesion_sites(model)))")
+    rho = model.rho
+    n_per = settings.steps_per_period
+    dt = model.inflow.period / n_per
+    grid = _grid_coefficients(model, lay, dt)
+    ends = _outlet_ends(model, lay, dt)
+    groups = _junction_groups(model, settings, lay, dt)
+    samples = model.inflow.samples
     q_scale = jnp.maximum(jnp.max(jnp.abs(samples)), 1e-30)
     p0 = model.p0
     outlet = model.outlet
     block = settings.block_samples * settings.steps_per_sample
     oconst = outlet.prepare(n_per, block, dt)
-    if (lay.rings, lay.webs) != _lesion_sites(model):
-        raise ValueError("the layout's lesion sites differ from the model's (use _layout(topo, *_lesion_sites(model)))")
-    total_pressure = model.convention.junction_pressure == "total"
     implicit = settings.newton_gradient == "implicit"
-    groups = []
-    for g in lay.groups:
-        vs = jnp.asarray(g.vessels)
-        groups.append(
-            dict(
-                nodes=jnp.asarray(g.nodes),
-                halves=jnp.asarray(g.halves),
-                sign=jnp.asarray(g.sign),
-                a0=a0_v[vs],
-                ehr=ehr_v[vs],
-                theta=th_v[vs],
-                fv=fv_v[vs],
-                fb=fb_v[vs],
-                loss=_lesion_loss(model, g.kind, dt),
-                iters=settings.junction_iters if g.kind == "plain" else settings.lesion_iters,
-            )
-        )
-
-    def inflow_at(n):
-        # Exact sample index arithmetic: t_n = n·T/n_per, sample s = t_n·K/T.
-        num = n * k_in
-        i0 = num // n_per
-        w = (num - i0 * n_per).astype(float) / n_per
-        i0 = jnp.mod(i0, k_in)
-        return (1.0 - w) * samples[i0] + w * samples[jnp.mod(i0 + 1, k_in)]
-
-    def source(q, a, fv, fb):
-        return -(fv + fb * jnp.sqrt(a)) * q / a
-
-    def pel(a, a0, ehr):
-        return (4.0 / 3.0) * ehr * (jnp.sqrt(a / a0) - 1.0)
-
-    def wave(a, a0, ehr):
-        return jnp.sqrt((2.0 / 3.0) * ehr / rho * jnp.sqrt(a / a0))
-
-    def flux(q, a, kb, kb0, fv, fb):
-        """Momentum flux q²/A + B(A) and source S (one division, one square root)."""
-        sa = jnp.sqrt(a)
-        u = q / a
-        return q * u + (kb * a * sa - kb0), -(fv + fb * sa) * u
+    f_in = int(lay.first[lay.root])
+    junction_opts = dict(
+        rho=rho, dt=dt, total_pressure=model.convention.junction_pressure == "total",
+        implicit=implicit, stop_rtol=settings.lesion_stop_rtol,
+    )  # fmt: skip
 
     def step(st: _State, ctx: Any) -> tuple[_State, Any]:
-        """One time step; also the outlet's accumulated term of the step."""
+        """One time step n → n+1; also the outlet's accumulated term of the step."""
         n = st.step
-        qo, ao = st.q, st.a
-        r2, s2 = flux(qo, ao, kbn, kb0n, fvn, fbn)
-        # Half step at i+½ on all consecutive pairs; straddling pairs held at rest so
-        # that their (unused) fluxes stay finite, also for reverse mode.
-        ah = 0.5 * (ao[:-1] + ao[1:]) - 0.5 * thh * (qo[1:] - qo[:-1])
-        qh = (0.5 * (qo[:-1] + qo[1:]) - 0.5 * thh * (r2[1:] - r2[:-1])
-              + 0.25 * dt * (s2[:-1] + s2[1:]))  # fmt: skip
-        ah = jnp.where(pair_ok, ah, a0h)
-        qh = jnp.where(pair_ok, qh, 0.0)
-        r2h, s2h = flux(qh, ah, kbh, kb0h, fvh, fbh)
-        # Full step at every node from its two neighbouring half points; the vessel end
-        # points are overwritten below by the inlet, junction and outlet conditions.
-        a_int = ao[1:-1] - thi * (qh[1:] - qh[:-1])
-        q_int = qo[1:-1] - thi * (r2h[1:] - r2h[:-1]) + 0.5 * dt * (s2h[1:] + s2h[:-1])
-        an = jnp.concatenate([ao[:1], a_int, ao[-1:]])
-        qn = jnp.concatenate([qo[:1], q_int, qo[-1:]])
-        # Inlet: prescribed flow, ghost half flux averaging to the boundary flows.
-        q_in_new = inflow_at(n + 1)
-        q_in_old = inflow_at(n)
-        q_ghost = q_in_new + q_in_old - qh[h_in]
-        an = an.at[f_in].set(ao[f_in] - thn[f_in] * (qh[h_in] - q_ghost))
-        qn = qn.at[f_in].set(q_in_new)
-        # Junctions, batched by kind.
-        jp, jph, jq, jres = [], [], [], jnp.zeros(())
-        for g, pg, phg, qg in zip(groups, st.jp, st.jph, st.jq, strict=True):
-            nodes, halves = g["nodes"], g["halves"]
-            qon, aon = qo[nodes], ao[nodes]
-            if total_pressure:  # ½ρu² of each branch at n (Convention.junction_pressure)
-                u_n = qon / aon
-                offset = 0.5 * rho * u_n * u_n
-            else:
-                offset = None
-            q1, a1, p_sol, ph_sol, res, q_sol = solve_junctions(
-                q_old=qon,
-                a_old=aon,
-                q_half=qh[halves],
-                a_half=ah[halves],
-                r2_half=r2h[halves],
-                s_half=s2h[halves],
-                theta=g["theta"],
-                sign=g["sign"],
-                a0=g["a0"],
-                ehr=g["ehr"],
-                fv=g["fv"],
-                fb=g["fb"],
-                rho=rho,
-                dt=dt,
-                p_guess=pg,
-                ph_guess=phg,
-                n_iter=g["iters"],
-                loss=g["loss"],
-                q_guess=None if g["loss"] is None else qg,
-                offset=offset,
-                implicit=implicit,
-                stop_rtol=settings.lesion_stop_rtol,
-            )
-            qn = qn.at[nodes].set(q1)
-            an = an.at[nodes].set(a1)
-            jp.append(p_sol)
-            jph.append(ph_sol)
-            jq.append(q_sol)
-            jres = jnp.maximum(jres, jnp.max(res))
-        # Outlets: outgoing characteristic + q = a p + b.
-        ql, qm, al, am = qo[t_last], qo[t_prev], ao[t_last], ao[t_prev]
-        cl, cm = wave(al, a0t, ehrt), wave(am, a0t, ehrt)
-        ul, um = ql / al, qm / am
-        hpl = source(ql, al, fvt, fbt) / (cl - ul)
-        hpm = source(qm, am, fvt, fbt) / (cm - um)
-        ch = (ul + cl) * tht
-        q_r = ql - (ql - qm) * ch
-        a_r = al - (al - am) * ch
-        c_r = cl - (cl - cm) * ch
-        hp_r = hpl - (hpl - hpm) * ch
-        u_r = q_r / a_r
-        ca, cb = outlet.affine(oconst, ctx, st.outlet, n, dt)
-        w = c_r - u_r
-
-        def outlet_residual(x, ca, cb, w, q_r, a_r, hp_r, a0t, ehrt, p0):
-            p_tot = p0 + (4.0 / 3.0) * ehrt * (jnp.sqrt(x / a0t) - 1.0)
-            f = x + (ca * p_tot + cb - q_r) / w - a_r - hp_r * dt
-            return f, 1.0 + ca * (2.0 / 3.0) * ehrt / jnp.sqrt(x * a0t) / w
-
-        def solve_outlet(args, x):
-            for _ in range(settings.outlet_iters):
-                f, df = outlet_residual(x, *args)
-                x = x - f / df
-            return x
-
-        def tangent_outlet(x, args, args_dot):
-            (f, df), (f_dot, _) = jax.jvp(lambda a: outlet_residual(x, *a), (args,), (args_dot,))
-            ok = jnp.isfinite(f) & jnp.isfinite(df) & (df != 0.0)
-            return jnp.where(ok, -f_dot, 0.0) / jnp.where(ok, df, 1.0)
-
-        o_args = (ca, cb, w, q_r, a_r, hp_r, a0t, ehrt, p0)
-        x = _root(solve_outlet, tangent_outlet, o_args, al, implicit)
-        p_out = p0 + pel(x, a0t, ehrt)
-        q_out = ca * p_out + cb
-        ores = jnp.max(jnp.abs(outlet_residual(x, *o_args)[0]) / a0t)
-        an = an.at[t_last].set(x)
-        qn = qn.at[t_last].set(q_out)
-        out_new = outlet.update(oconst, ctx, st.outlet, p_out, q_out, n, dt)
-        dacc = outlet.accumulate(oconst, p_out, n)
-        # Run-time checks, first failure wins; a failed state stays frozen. Every
-        # step: finite with A > 0 (one reduction: a marker 1e300 where A ≤ 0, inf
-        # where non-finite) and the Newton residuals; the Courant number once per
-        # sample (`check_cfl`).
-        fin_i = jnp.isfinite(qn) & jnp.isfinite(an)
-        worst = jnp.max(jnp.where(fin_i, jnp.where(an > 0, 0.0, 1e300), jnp.inf))
-        finite = worst < jnp.inf
-        positive = worst < 1e300
-        newton_bad = (jres > settings.newton_rtol * q_scale) | (ores > settings.newton_rtol)
-        newton_bad = newton_bad | ~jnp.isfinite(jres) | ~jnp.isfinite(ores)
-        code = jnp.where(
-            ~finite,
-            Status.NON_FINITE,
-            jnp.where(
-                ~positive,
-                Status.NEGATIVE_AREA,
-                jnp.where(newton_bad, Status.NEWTON_RESIDUAL, Status.OK),
-            ),
-        ).astype(jnp.int32)
-        was_ok = st.status == Status.OK
-        now_ok = was_ok & (code == Status.OK)
-        new = _State(
-            q=qn,
-            a=an,
-            outlet=out_new,
-            outlet_block=st.outlet_block,
-            jp=tuple(jp),
-            jph=tuple(jph),
-            jq=tuple(jq),
-            step=n + 1,
-            status=jnp.where(was_ok, code, st.status),
-            failed_step=jnp.where(was_ok & (code != Status.OK), n + 1, st.failed_step),
-            # The failing step's values are kept too: they say why it failed.
-            max_jres=jnp.where(was_ok, jnp.maximum(st.max_jres, jres), st.max_jres),
-            max_ores=jnp.where(was_ok, jnp.maximum(st.max_ores, ores), st.max_ores),
-            max_cfl=st.max_cfl,
+        qh, ah, r2h, s2h = _richtmyer_half_step(st.q, st.a, grid, dt)
+        qn, an = _richtmyer_full_step(st.q, st.a, qh, r2h, s2h, grid, dt)
+        q_in_new = _inflow_at(n + 1, samples, n_per)
+        q_in_old = _inflow_at(n, samples, n_per)
+        qn, an = _inlet_update(qn, an, st.a, qh, q_in_old, q_in_new, f_in, grid.thn[f_in])
+        qn, an, jp, jph, jq, jres = _junction_update(
+            qn, an, st, (qh, ah, r2h, s2h), groups, **junction_opts
         )
-        frozen = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(now_ok, a, b),
-            (new.q, new.a, new.outlet, new.jp, new.jph, new.jq),
-            (st.q, st.a, st.outlet, st.jp, st.jph, st.jq),
-        )
-        dacc = jax.tree_util.tree_map(lambda d: jnp.where(now_ok, d, 0.0), dacc)
-        return eqx.tree_at(
-            lambda s: (s.q, s.a, s.outlet, s.jp, s.jph, s.jq), new, frozen
-        ), dacc
-
-    def init() -> _State:
-        a = a0n
-        q = jnp.full_like(a, 1e-12)
-        jp = tuple(jnp.zeros(g["nodes"].shape[0]) for g in groups)
-        bstate, sstate = outlet.init_state(p0, n_per, block)
-        return _State(
-            q=q,
-            a=a,
-            outlet=sstate,
-            outlet_block=bstate,
-            jp=jp,
-            jph=jp,
-            jq=tuple(jnp.zeros((2, g["nodes"].shape[0])) for g in groups),
-            step=jnp.zeros((), jnp.int64),
-            status=jnp.zeros((), jnp.int32),
-            failed_step=jnp.full((), -1, jnp.int64),
-            max_jres=jnp.zeros(()),
-            max_ores=jnp.zeros(()),
-            max_cfl=jnp.zeros(()),
-        )
+        qn, an, out_new, dacc, ores = _outlet_update(
+            qn, an, st, ctx, ends, outlet, oconst, p0, rho=rho, dt=dt,
+            n_iter=settings.outlet_iters, implicit=implicit,
+        )  # fmt: skip
+        code = _step_status(qn, an, jres, ores, q_scale, settings.newton_rtol)
+        new = dataclasses.replace(
+            st, q=qn, a=an, outlet=out_new, jp=jp, jph=jph, jq=jq, step=n + 1,
+            max_jres=jres, max_ores=ores,
+        )  # fmt: skip
+        return _advance_or_freeze(st, new, code, dacc)
 
     probe = jnp.stack([jnp.asarray(lay.first), jnp.asarray(lay.mid), jnp.asarray(lay.last)])
-    probe_v = nv[probe]
-
-    def check_cfl(st: _State) -> _State:
-        """Courant number (|u| + c)Δt/h of the state, checked once per sample.
-
-        Evaluated every step it was ~5 % of the step (three square roots and a
-        division per node); the CFL instability of Lax–Wendroff grows over many
-        steps, so a violation is still caught, at the end of the sample in which
-        it starts, on a state that is finite with A > 0 (that is checked every step).
-        """
-        a = jnp.where(st.a > 0, st.a, a0n)
-        cfl = jnp.max((jnp.abs(st.q / a) + jnp.sqrt(kcn * jnp.sqrt(a))) * thn)
-        cfl = jnp.where(jnp.isfinite(cfl), cfl, 0.0)
-        was_ok = st.status == Status.OK
-        bad = was_ok & (cfl > settings.cfl_max)
-        return dataclasses.replace(
-            st,
-            status=jnp.where(bad, jnp.int32(Status.CFL_VIOLATED), st.status),
-            failed_step=jnp.where(bad, st.step, st.failed_step),
-            max_cfl=jnp.where(was_ok, jnp.maximum(st.max_cfl, cfl), st.max_cfl),
-        )
+    nv_probe = jnp.asarray(lay.node_vessel)[probe]
 
     def record(st: _State):
         a = st.a[probe]
-        p = p0 + pel(a, a0_v[probe_v], ehr_v[probe_v])
+        p = p0 + _elastic_pressure(a, model.network.area0[nv_probe], model.ehr[nv_probe])
         return p, st.q[probe], a
 
     def begin(st: _State):
@@ -772,6 +1091,8 @@ def _make_step(model: Model, settings: SolverSettings, lay: _Layout):
         bstate, sstate = outlet.end_block(oconst, ctx, st.outlet_block, st.outlet, acc)
         return eqx.tree_at(lambda s: (s.outlet_block, s.outlet), st, (bstate, sstate))
 
+    init = functools.partial(_rest_state, grid, groups, outlet, p0, n_per, block)
+    check_cfl = functools.partial(_check_cfl, grid=grid, cfl_max=settings.cfl_max)
     return step, init, record, dt, begin, end, outlet.accumulator, check_cfl
 
 
