@@ -28,6 +28,14 @@ Jacobian, batched over all junctions of one kind (joint, bifurcation,
 trifurcation). The solution is the reference's (same equations); the cost is a
 few elementwise operations per junction.
 
+The code follows these steps: `_branches` (items 1–2: branch values from the
+junction pressures), `_plain_system` / `_lossy_system` (residual assembly, items
+3–4, and the analytic Jacobian), `_plain_newton` / `_lossy_newton` with
+`_damped_newton_step` and `_newton_direction` (the Newton updates), `_plain_tangent`
+/ `_lossy_tangent` with `_root` (the implicit derivative), and `_solve_plain` /
+`_solve_lossy`, which [`solve_junctions`][cte_jax.junctions.solve_junctions]
+dispatches to.
+
 **Derivatives.** By default the root is differentiated by the implicit function
 theorem, not through the iterations: the solve is a `jax.custom_jvp` function of the
 junction's inputs θ whose tangent is ẋ = −J(x*)⁻¹ (∂R/∂θ) θ̇ at the computed root x*,
@@ -73,6 +81,9 @@ results.
 """
 
 from __future__ import annotations
+
+import functools
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -380,122 +391,187 @@ def solve_junctions(
     # (`jax.custom_jvp` must not close over traced values, so the signs travel too.)
     params = dict(arrays=arrays, offset=offset, loss=loss, rho=rho, dt=dt, sign=sign)
     if loss is None:
-
-        def plain(prm):
-            return _plain_system(
-                prm["arrays"], prm["sign"], prm["rho"], prm["dt"], prm["offset"]
-            )
-
-        def solve_plain(prm, x):
-            system = plain(prm)
-            p, ph = x
-            for _ in range(n_iter):
-                _, _, g1, g2, (j11, _, j21, j22) = system(p, ph)
-                # Jacobian [[j11, 0], [j21, j22]] (G_1 does not depend on P^{n+½}).
-                dp = -g1 / j11
-                dph = -(g2 + j21 * dp) / j22
-                p = p + dp
-                ph = ph + dph
-            return jnp.stack([p, ph])
-
-        def tangent_plain(x, prm, prm_dot):
-            def residual(prm):
-                _, _, g1, g2, jac = plain(prm)(x[0], x[1])
-                return jnp.stack([g1, g2]), jac
-
-            r, r_dot, (j11, _, j21, j22) = jax.jvp(residual, (prm,), (prm_dot,), has_aux=True)
-            ok = jnp.isfinite(r).all(axis=0) & (jnp.abs(j11 * j22) > 0)
-            ok = ok & jnp.isfinite(j11 * j21 * j22)
-            j11, j22 = jnp.where(ok, j11, 1.0), jnp.where(ok, j22, 1.0)
-            j21 = jnp.where(ok, j21, 0.0)
-            dp = jnp.where(ok, -r_dot[0], 0.0) / j11
-            return jnp.stack([dp, jnp.where(ok, -(r_dot[1] + j21 * dp), 0.0) / j22])
-
-        x = _root(solve_plain, tangent_plain, params, jnp.stack([p_guess, ph_guess]), implicit)
-        q1, a1, g1, g2, _ = plain(params)(x[0], x[1])
-        qs = jnp.stack([q1[:, 0], q1[:, 0]])
-        return q1, a1, x[0], x[1], jnp.maximum(jnp.abs(g1), jnp.abs(g2)), qs
-
-    def lossy(prm):
-        return _lossy_system(
-            prm["arrays"], prm["sign"], prm["rho"], prm["dt"], prm["loss"], prm["offset"]
-        )
-
+        return _solve_plain(params, p_guess, ph_guess, n_iter=n_iter, implicit=implicit)
+    if q_guess is None:
+        q_guess = _parent_flow_guess(params, p_guess, ph_guess)
     # Without the implicit derivative the loop must stay reverse-differentiable.
     stop_rtol = stop_rtol if implicit else 0.0
+    return _solve_lossy(
+        params, p_guess, ph_guess, q_guess, n_iter=n_iter, implicit=implicit,
+        stop_rtol=stop_rtol,
+    )  # fmt: skip
 
-    def solve_lossy(prm, x):
-        system = lossy(prm)
-        lam = jnp.asarray(LINE_SEARCH)[:, None, None]
 
-        # A rolled loop: unrolled, the iterations (each with its line search) made up
-        # most of a lesion case's program, and its reverse-mode compilation then
-        # needed ~3 GB; the loop costs the forward step nothing measurable.
-        def iteration(x):
-            _, _, r, jac, _ = system(*x)
-            step = jnp.stack(_newton_direction(r, jac))
-            # Line search on the flow residual (ml/s): the largest fraction that
-            # reduces it, else the best one tried (non-finite trials never win).
-            trial = x[None] + lam * step[None]
-            _, _, rt, _, _ = system(*jnp.moveaxis(trial, 1, 0))
-            n0 = jnp.sum(r * r, axis=-1)
-            nt = jnp.sum(rt * rt, axis=-1)
-            nt = jnp.where(jnp.isfinite(nt), nt, jnp.inf)
-            ok = nt <= (1.0 - 1e-4 * lam[:, :, 0]) * n0[None]
-            first = jnp.argmax(ok, axis=0)
-            best = jnp.argmin(nt, axis=0)
-            fracs = jnp.asarray(LINE_SEARCH)
-            any_ok = jnp.any(ok, axis=0)
-            finite = jnp.isfinite(jnp.min(nt, axis=0))
-            frac = jnp.where(any_ok, fracs[first], jnp.where(finite, fracs[best], 0.0))
-            # The squared residual at the new iterate: the chosen trial's.
-            pick = lambda i: jnp.take_along_axis(nt, i[None], axis=0)[0]  # noqa: E731
-            n_new = jnp.where(any_ok, pick(first), jnp.where(finite, pick(best), n0))
-            return x + frac[None] * jnp.where(jnp.isfinite(step), step, 0.0), n_new
+# ----------------------------------------------------------------------------------
+# Plain junctions: 2×2 Newton on (P^{n+1}, P^{n+½}) (eqs. 9–10)
 
-        if stop_rtol <= 0.0:
-            return jax.lax.fori_loop(0, n_iter, lambda _, x: iteration(x)[0], x)
-        # Early exit once every junction of the group is converged (the derivative
-        # comes from the root, so the loop need not be reverse-differentiable).
-        q_scale = jnp.max(jnp.abs(prm["arrays"]["q_old"]), axis=1) + jnp.max(
-            jnp.abs(prm["arrays"]["q_half"]), axis=1
-        )
-        tol2 = (stop_rtol * q_scale + 1e-300) ** 2
 
-        def body(c):
-            i, x, _ = c
-            return (i + 1, *iteration(x))
+def _plain_of(prm: dict) -> Callable:
+    """The plain-junction system (P, P½) → (q1, a1, G1, G2, J) of the root's inputs."""
+    return _plain_system(prm["arrays"], prm["sign"], prm["rho"], prm["dt"], prm["offset"])
 
-        def cond(c):
-            i, _, n = c
-            return (i < n_iter) & jnp.any(~(n <= tol2))
 
-        n_start = jnp.full(x.shape[1:], jnp.inf)
-        return jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, n_start))[1]
+def _plain_newton(prm: dict, x: Array, *, n_iter: int) -> Array:
+    """`n_iter` Newton iterations on (G1, G2) = 0 from x = (P, P½) [2, J] (dyn/cm²).
 
-    def tangent_lossy(x, prm, prm_dot):
-        def residual(prm):
-            _, _, r, jac, _ = lossy(prm)(*x)
-            return r, jac
+    The Jacobian is lower triangular, [[∂G1/∂P, 0], [∂G2/∂P, ∂G2/∂P½]]: the n+½
+    conservation G1 = Σ s_b q_b^{n+½} does not depend on P^{n+½} (the ghost flow
+    follows from A^{n+1}(P) alone), so each iteration is two scalar divisions.
+    """
+    system = _plain_of(prm)
+    p, ph = x
+    for _ in range(n_iter):
+        _, _, g1, g2, (j11, _, j21, j22) = system(p, ph)
+        dp = -g1 / j11
+        dph = -(g2 + j21 * dp) / j22
+        p = p + dp
+        ph = ph + dph
+    return jnp.stack([p, ph])
 
-        r, r_dot, jac = jax.jvp(residual, (prm,), (prm_dot,), has_aux=True)
-        # A failed solve (flagged by the residual check) passes no derivative on.
-        ok = jnp.isfinite(r).all(axis=1) & jnp.isfinite(jac).all(axis=(1, 2))
-        ok = ok & jnp.isfinite(jnp.stack(_newton_direction(r, jac))).all(axis=0)
-        eye = jnp.broadcast_to(jnp.eye(4), jac.shape)
-        jac = jnp.where(ok[:, None, None], jac, eye)
-        return jnp.stack(_newton_direction(jnp.where(ok[:, None], r_dot, 0.0), jac))
 
-    p, ph = p_guess, ph_guess
-    if q_guess is None:
-        par = {k: (v[:, :1] if v.ndim == 2 else v) for k, v in arrays.items()}
-        o0 = 0.0 if offset is None else offset[:, :1]
-        b0 = _branches(p[:, None] - o0, ph[:, None] - o0, s=sign[None, :1], rho=rho, dt=dt,
-                       **par)  # fmt: skip
-        q_guess = jnp.stack([b0["q1"][:, 0], b0["qb"][:, 0]])
-    x0 = jnp.concatenate([jnp.stack([p, ph]), q_guess])  # [4, J]
-    x = _root(solve_lossy, tangent_lossy, params, x0, implicit)
-    q1, a1, r, _, _ = lossy(params)(*x)
+def _plain_tangent(x: Array, prm: dict, prm_dot: dict) -> Array:
+    """ẋ = −J(x)⁻¹ ∂(G1, G2)/∂prm · prm_dot at the root x (triangular solve).
+
+    A failed junction (non-finite residual or singular Jacobian, flagged by the
+    residual check) passes no derivative on.
+    """
+
+    def residual(prm):
+        _, _, g1, g2, jac = _plain_of(prm)(x[0], x[1])
+        return jnp.stack([g1, g2]), jac
+
+    r, r_dot, (j11, _, j21, j22) = jax.jvp(residual, (prm,), (prm_dot,), has_aux=True)
+    ok = jnp.isfinite(r).all(axis=0) & (jnp.abs(j11 * j22) > 0)
+    ok = ok & jnp.isfinite(j11 * j21 * j22)
+    j11, j22 = jnp.where(ok, j11, 1.0), jnp.where(ok, j22, 1.0)
+    j21 = jnp.where(ok, j21, 0.0)
+    dp = jnp.where(ok, -r_dot[0], 0.0) / j11
+    return jnp.stack([dp, jnp.where(ok, -(r_dot[1] + j21 * dp), 0.0) / j22])
+
+
+def _solve_plain(
+    params: dict, p_guess: Array, ph_guess: Array, *, n_iter: int, implicit: bool
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """Plain junctions: Newton root, then the branch values and residual there.
+
+    Returns solve_junctions' tuple; the "parent flows" are (q1_parent, q1_parent),
+    unused by a plain junction but of the lesion groups' shape.
+    """
+    solve = functools.partial(_plain_newton, n_iter=n_iter)
+    x = _root(solve, _plain_tangent, params, jnp.stack([p_guess, ph_guess]), implicit)
+    q1, a1, g1, g2, _ = _plain_of(params)(x[0], x[1])
+    qs = jnp.stack([q1[:, 0], q1[:, 0]])
+    return q1, a1, x[0], x[1], jnp.maximum(jnp.abs(g1), jnp.abs(g2)), qs
+
+
+# ----------------------------------------------------------------------------------
+# Lesion junctions: damped Newton on (P, P½, Q, Q½) (eqs. 9–13)
+
+
+def _lossy_of(prm: dict) -> Callable:
+    """The lesion-junction system (P, P½, Q, Q½) → (q1, a1, R, J, parent) of the inputs."""
+    return _lossy_system(
+        prm["arrays"], prm["sign"], prm["rho"], prm["dt"], prm["loss"], prm["offset"]
+    )
+
+
+def _parent_flow_guess(params: dict, p: Array, ph: Array) -> Array:
+    """(Q, Q½) [2, J]: the parent's branch flows at n+1 and n+½ at pressures (P, P½)."""
+    arrays, offset, sign = params["arrays"], params["offset"], params["sign"]
+    par = {k: (v[:, :1] if v.ndim == 2 else v) for k, v in arrays.items()}
+    o0 = 0.0 if offset is None else offset[:, :1]
+    b0 = _branches(p[:, None] - o0, ph[:, None] - o0, s=sign[None, :1], rho=params["rho"],
+                   dt=params["dt"], **par)  # fmt: skip
+    return jnp.stack([b0["q1"][:, 0], b0["qb"][:, 0]])
+
+
+def _damped_newton_step(system: Callable, x: Array) -> tuple[Array, Array]:
+    """One Newton step on the augmented system with a line search on the flow residual.
+
+    Direction by `_newton_direction`; the step fractions of `LINE_SEARCH` are all
+    evaluated at once, and the largest one that reduces Σ R² (ml²/s²) by the
+    Armijo factor 1 − 10⁻⁴λ is taken, else the best one tried (non-finite trials
+    never win; none finite: no step). Returns (x_new [4, J], Σ R² at x_new [J]).
+    """
+    lam = jnp.asarray(LINE_SEARCH)[:, None, None]
+    _, _, r, jac, _ = system(*x)
+    step = jnp.stack(_newton_direction(r, jac))
+    trial = x[None] + lam * step[None]
+    _, _, rt, _, _ = system(*jnp.moveaxis(trial, 1, 0))
+    n0 = jnp.sum(r * r, axis=-1)
+    nt = jnp.sum(rt * rt, axis=-1)
+    nt = jnp.where(jnp.isfinite(nt), nt, jnp.inf)
+    ok = nt <= (1.0 - 1e-4 * lam[:, :, 0]) * n0[None]
+    first = jnp.argmax(ok, axis=0)
+    best = jnp.argmin(nt, axis=0)
+    fracs = jnp.asarray(LINE_SEARCH)
+    any_ok = jnp.any(ok, axis=0)
+    finite = jnp.isfinite(jnp.min(nt, axis=0))
+    frac = jnp.where(any_ok, fracs[first], jnp.where(finite, fracs[best], 0.0))
+    # The squared residual at the new iterate: the chosen trial's.
+    pick = lambda i: jnp.take_along_axis(nt, i[None], axis=0)[0]  # noqa: E731
+    n_new = jnp.where(any_ok, pick(first), jnp.where(finite, pick(best), n0))
+    return x + frac[None] * jnp.where(jnp.isfinite(step), step, 0.0), n_new
+
+
+def _lossy_newton(prm: dict, x: Array, *, n_iter: int, stop_rtol: float) -> Array:
+    """Damped Newton iterations from x = (P, P½, Q, Q½) [4, J].
+
+    A rolled loop: unrolled, the iterations (each with its line search) made up
+    most of a lesion case's program, and its reverse-mode compilation then needed
+    ~3 GB; the loop costs the forward step nothing measurable. With `stop_rtol` > 0
+    the loop leaves (after at least one iteration) once every junction's flow
+    residual is at most `stop_rtol` × its flow scale max|q_old| + max|q_half|
+    (ml/s) — allowed only when the derivative comes from the root, since a
+    `while_loop` is not reverse-differentiable.
+    """
+    system = _lossy_of(prm)
+    if stop_rtol <= 0.0:
+        return jax.lax.fori_loop(0, n_iter, lambda _, x: _damped_newton_step(system, x)[0], x)
+    q_scale = jnp.max(jnp.abs(prm["arrays"]["q_old"]), axis=1) + jnp.max(
+        jnp.abs(prm["arrays"]["q_half"]), axis=1
+    )
+    tol2 = (stop_rtol * q_scale + 1e-300) ** 2
+
+    def body(c):
+        i, x, _ = c
+        return (i + 1, *_damped_newton_step(system, x))
+
+    def cond(c):
+        i, _, n = c
+        return (i < n_iter) & jnp.any(~(n <= tol2))
+
+    n_start = jnp.full(x.shape[1:], jnp.inf)
+    return jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, n_start))[1]
+
+
+def _lossy_tangent(x: Array, prm: dict, prm_dot: dict) -> Array:
+    """ẋ = −J(x)⁻¹ ∂R/∂prm · prm_dot at the root x (the eliminated 4×4 solve).
+
+    A failed solve (flagged by the residual check) passes no derivative on.
+    """
+
+    def residual(prm):
+        _, _, r, jac, _ = _lossy_of(prm)(*x)
+        return r, jac
+
+    r, r_dot, jac = jax.jvp(residual, (prm,), (prm_dot,), has_aux=True)
+    ok = jnp.isfinite(r).all(axis=1) & jnp.isfinite(jac).all(axis=(1, 2))
+    ok = ok & jnp.isfinite(jnp.stack(_newton_direction(r, jac))).all(axis=0)
+    eye = jnp.broadcast_to(jnp.eye(4), jac.shape)
+    jac = jnp.where(ok[:, None, None], jac, eye)
+    return jnp.stack(_newton_direction(jnp.where(ok[:, None], r_dot, 0.0), jac))
+
+
+def _solve_lossy(
+    params: dict, p_guess: Array, ph_guess: Array, q_guess: Array, *, n_iter: int,
+    implicit: bool, stop_rtol: float,
+) -> tuple[Array, Array, Array, Array, Array, Array]:  # fmt: skip
+    """Lesion junctions: damped Newton root, then the branch values and residual there."""
+    x0 = jnp.concatenate([jnp.stack([p_guess, ph_guess]), q_guess])  # [4, J]
+    solve = functools.partial(_lossy_newton, n_iter=n_iter, stop_rtol=stop_rtol)
+    x = _root(solve, _lossy_tangent, params, x0, implicit)
+    q1, a1, r, _, _ = _lossy_of(params)(*x)
     return q1, a1, x[0], x[1], jnp.max(jnp.abs(r), axis=1), x[2:]
 
 
