@@ -35,6 +35,7 @@ plugins:
 nav:
   - Home: index.md
   - Getting started in Python: python.md
+  - "Model types: Case → CaseModel → Model": models.md
   - Reproducing Colebank 2021: reproduction.md
   - Network and topology: network.md
   - Default case: default_case.md
