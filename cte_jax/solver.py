@@ -495,9 +495,9 @@ def _flux_coefficients(a0: Array, ehr: Array, rho: float) -> tuple[Array, Array]
     """(kb, kb0) of B(A) = kb·A^{3/2} − kb0, the pressure part of the momentum flux.
 
     B(A) = ∫ (A/ρ) ∂p/∂A dA with p of eq. 7 is (4/(9ρ))(Eh/r0)(A^{3/2}/√A0 − A0), so
-    kb = (4/9)(Eh/r0)/(ρ√A0) (cm^{3/2}·cm/s² … units of B are cm⁴/s²) and
-    kb0 = (4/9)(Eh/r0)A0/ρ. Loop invariants: computed once per run, since the step
-    is bound by the divisions and square roots over all grid points.
+    kb = (4/9)(Eh/r0)/(ρ√A0) (cm/s²) and kb0 = (4/9)(Eh/r0)A0/ρ (cm⁴/s², the unit
+    of B and of q²/A). Loop invariants: computed once per run, since the step is
+    bound by the divisions and square roots over all grid points.
     """
     k = (4.0 / 9.0) * ehr / rho
     return k / jnp.sqrt(a0), k * a0
@@ -1003,7 +1003,7 @@ def _rest_state(
     grid: _Grid, groups: tuple[_JunctionGroup, ...], outlet: Any, p0: Any, n_per: int,
     block: int,
 ) -> _State:  # fmt: skip
-    """The cold start: A = A0, q = 1e-12 ml/s (not 0: u = q/A stays differentiable)."""
+    """The cold start: A = A0, q = 1e-12 ml/s everywhere, junction guesses 0, the outlet at p0."""
     a = grid.a0n
     q = jnp.full_like(a, 1e-12)
     jp = tuple(jnp.zeros(g.nodes.shape[0]) for g in groups)
