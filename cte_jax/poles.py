@@ -66,6 +66,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Complex, Float
 
+from ._host import single_threaded_blas
+
 __all__ = [
     "FitReport",
     "PoleFit",
@@ -528,10 +530,11 @@ def fit_admittance(
                 "fit at nominal parameters)"
             ) from None
         kw = dict(placement or {})
-        pl = np.stack(
-            [place_poles(y_host[i], n_steps, n_complex=n_complex, n_real=n_real, **kw)
-             for i in range(n)]
-        )
+        with single_threaded_blas():  # hundreds of small solves: threads only cost
+            pl = np.stack(
+                [place_poles(y_host[i], n_steps, n_complex=n_complex, n_real=n_real, **kw)
+                 for i in range(n)]
+            )
     else:
         pl = np.asarray(poles, dtype=complex)
         if pl.ndim == 1:
