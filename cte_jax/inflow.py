@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._host import device_array
 from .units import PERIOD
 
 
@@ -54,7 +55,7 @@ class Inflow(eqx.Module):
             raise InflowError(f"inflow sample {k} is not finite ({q[k]!r})")
         if not (np.isfinite(period) and period > 0):
             raise InflowError(f"inflow period must be positive, got {period!r} s")
-        return cls(samples=jnp.asarray(q), period=float(period))
+        return cls(samples=device_array(q), period=float(period))
 
     @classmethod
     def from_time_series(cls, t: ArrayLike, q: ArrayLike) -> Inflow:

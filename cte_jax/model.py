@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._host import device_array
 from .conventions import CONSISTENT, Convention, get_convention
 from .inflow import Inflow
 from .lesions import RingLesions, WebLesions
@@ -46,7 +47,7 @@ def boundary_layer_friction(
     nu = mu / rho
     delta = np.sqrt(nu * period / (2.0 * np.pi))
     fb = 2.0 * np.sqrt(np.pi) * nu / delta
-    return jnp.zeros(n_vessels), jnp.full(n_vessels, fb)
+    return device_array(np.zeros(n_vessels)), device_array(np.full(n_vessels, fb))
 
 
 def profile_friction(
@@ -293,24 +294,32 @@ def tree_outlet(
     if isinstance(network.radius, jax.core.Tracer):
         raise ValueError("tree_outlet needs concrete terminal radii for the tree depth")
     r_host = np.asarray(network.radius, dtype=float)[term]
-    r_t = jnp.asarray(r_host)
     depth = depth_bounds(float(np.max(r_host)), alpha, beta, r_min)
     k1, k2, k3 = k_sa
     first, inv = _tree_groups(r_host, (k1, k2, k3, z_trm))
     n_t = r_host.shape[0]
 
+    # Concrete parameters are broadcast and gathered on the host: each eager jnp
+    # broadcast or gather compiles (tens of ms each); copies are exact either way.
     def per_group(x):
-        return jnp.broadcast_to(jnp.asarray(x, dtype=float), (n_t,))[jnp.asarray(first)]
+        if isinstance(x, jax.core.Tracer):
+            return jnp.broadcast_to(jnp.asarray(x, dtype=float), (n_t,))[jnp.asarray(first)]
+        return device_array(np.broadcast_to(np.asarray(x, dtype=float), (n_t,))[first])
+
+    def per_terminal(x):
+        if isinstance(x, jax.core.Tracer):
+            return x[jnp.asarray(inv)]
+        return device_array(np.asarray(x)[inv])
 
     tree = StructuredTree(
-        r_t[jnp.asarray(first)], per_group(k1), per_group(k2), per_group(k3), per_group(z_trm),
-        alpha=alpha, beta=beta, r_min=r_min,
+        device_array(r_host[first]), per_group(k1), per_group(k2), per_group(k3),
+        per_group(z_trm), alpha=alpha, beta=beta, r_min=r_min,
     )
-    gather = jnp.asarray(inv)
     period = inflow.period
     if kind == "exact":
         y = admittance_kernel(tree, steps_per_period, period, convention=conv, max_depth=depth)
-        return TreeConvolution(kernel=y[gather], period=period, warmup=conv.convolution_warmup)
+        return TreeConvolution(kernel=per_terminal(y), period=period,
+                               warmup=conv.convolution_warmup)
     n_harm = steps_per_period // 2 + 1
     if poles is None:
         # The pole placement needs the whole spectrum (the causal part of the kernel).
@@ -339,7 +348,7 @@ def tree_outlet(
                 f"{margin.min():.3f}); increase n_complex or use kind='exact'",
                 stacklevel=2,
             )
-    fit = jax.tree_util.tree_map(lambda x: x[gather], fit)
+    fit = jax.tree_util.tree_map(per_terminal, fit)
     return TreePoles.from_fit(fit, period=period, n_steps=steps_per_period,
                               warmup=conv.convolution_warmup)
 

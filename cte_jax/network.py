@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._host import device_array
 from .units import GRID_POINTS_PER_CM
 
 MAX_DAUGHTERS = 3
@@ -349,7 +350,7 @@ class Network(eqx.Module):
             if not np.all(np.isfinite(x)):
                 v = int(np.flatnonzero(~np.isfinite(x).all(axis=1))[0])
                 raise NetworkError(f"{_label(labels_t, v)} has a non-finite {what} point")
-            return jnp.asarray(x)
+            return device_array(x)
 
         cl = None
         if centerlines is not None:
@@ -365,11 +366,11 @@ class Network(eqx.Module):
                     )
                 if not np.all(np.isfinite(c)):
                     raise NetworkError(f"{_label(labels_t, v)}: centreline has non-finite points")
-                cl_list.append(jnp.asarray(c))
+                cl_list.append(device_array(c))
             cl = tuple(cl_list)
         return cls(
-            length=jnp.asarray(length_np),
-            radius=jnp.asarray(radius_np),
+            length=device_array(length_np),
+            radius=device_array(radius_np),
             topology=topo,
             proximal=_points(proximal, "proximal"),
             distal=_points(distal, "distal"),

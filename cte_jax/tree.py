@@ -67,6 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Complex, Float
 
+from ._host import device_array
 from .conventions import CONSISTENT, Convention
 from .units import MU_BLOOD, PERIOD, RHO_BLOOD
 from .wall import stiffness
@@ -489,7 +490,11 @@ def harmonic_frequencies(
         ω_j, shape [n].
     """
     scale = convention.harmonic_time_scale * period
-    return 2.0 * jnp.pi * jnp.arange(n_harmonics, dtype=float) / scale
+    if isinstance(scale, jax.core.Tracer):
+        return 2.0 * jnp.pi * jnp.arange(n_harmonics, dtype=float) / scale
+    # On the host (no compilation), as XLA evaluates the expression above for a
+    # concrete scale: a product with the reciprocal 1/scale; the same bits.
+    return device_array(2.0 * np.pi * np.arange(n_harmonics, dtype=float) * (1.0 / scale))
 
 
 def _scale_table(depth: TreeDepth, alpha: float, beta: float) -> tuple[np.ndarray, np.ndarray]:
