@@ -95,10 +95,13 @@ import dataclasses
 import functools
 import types
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
-from scipy.spatial import cKDTree
+
+if TYPE_CHECKING:  # imported where used: trimesh and scipy.spatial take ~1 s to import
+    import trimesh
+    from scipy.spatial import cKDTree
 
 from .inflow import Inflow, parametric_inflow
 from .network import Network
@@ -260,6 +263,8 @@ class _LungShape:
 
     def mesh_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """Vertices (cm) and faces of the surface triangulated on an icosphere."""
+        import trimesh
+
         sphere = trimesh.creation.icosphere(subdivisions=_ICOSPHERE_SUBDIVISIONS, radius=1.0)
         u = np.asarray(sphere.vertices, dtype=np.float64)
         u = u / np.linalg.norm(u, axis=1, keepdims=True)
@@ -298,6 +303,8 @@ def default_lungs() -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
         `(left, right)`: new `trimesh.Trimesh` objects (a fresh copy on every call, so
         they may be modified freely), vertices in cm.
     """
+    import trimesh
+
     meshes = []
     for v, f in _lung_arrays():
         meshes.append(trimesh.Trimesh(vertices=v.copy(), faces=f.copy(), process=False))
@@ -306,6 +313,8 @@ def default_lungs() -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
 
 @functools.lru_cache(maxsize=8)
 def _lung_points(n: int) -> np.ndarray:
+    import trimesh
+
     shapes = (_LEFT, _RIGHT)
     vol = sum(float(trimesh.Trimesh(*a, process=False).volume) for a in _lung_arrays())
     # A grid a little finer than the target density, then a fixed-seed subset of size n.
@@ -430,6 +439,8 @@ def _nearest_far_from(
 
 @functools.lru_cache(maxsize=1)
 def _generate() -> Network:
+    from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(SEED)
     gamma = BRANCHING_EXPONENT
     shapes = (_LEFT, _RIGHT)
