@@ -11,12 +11,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import os
 import signal
 import sys
+import tempfile
 import threading
 import warnings
 import zipfile
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
 from .commands._common import CommandError
 
@@ -27,8 +30,56 @@ COMMANDS = (
 """Sub-command modules under `cte_jax.commands`, in the order `--help` lists them."""
 
 
+NO_CACHE_ENV = "CTE_JAX_NO_COMPILE_CACHE"
+"""Environment variable that turns the persistent compilation cache off (any non-empty
+value but `0`), like `--no-compile-cache`."""
+
+
 def _load(name: str):
     return importlib.import_module(f"cte_jax.commands.{name}")
+
+
+def compile_cache_dir() -> Path:
+    """Where the command line keeps JAX's persistent compilation cache.
+
+    `$XDG_CACHE_HOME/cte-jax/jax`, or `~/.cache/cte-jax/jax` when XDG_CACHE_HOME is
+    unset (the XDG base-directory convention).
+    """
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "cte-jax" / "jax"
+
+
+def enable_compile_cache(disabled: bool = False) -> Path | None:
+    """Turn on JAX's persistent compilation cache for this process; return its directory.
+
+    Compiled programs (the solver: several seconds each; the setup's smaller ones)
+    are then read back by later runs instead of compiled again. Every compilation
+    is kept (no minimum compile time): the setup's many small programs are what a
+    repeat run would otherwise compile again. Nothing is done (None) when
+    `disabled`, when the environment variable `CTE_JAX_NO_COMPILE_CACHE` is set, or
+    when JAX's own `JAX_COMPILATION_CACHE_DIR` already chose a directory (that one
+    is used as it is). A directory that cannot be created or written leaves the
+    cache off with one warning line on stderr; the command runs as without it.
+    """
+    import jax
+
+    env = os.environ.get(NO_CACHE_ENV, "").strip()
+    if disabled or (env and env != "0"):
+        return None
+    if jax.config.jax_compilation_cache_dir:
+        return Path(jax.config.jax_compilation_cache_dir)
+    path = compile_cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        print(f"cte-jax: warning: compilation cache off ({path} is not writable: "
+              f"{_one_line(exc)})", file=sys.stderr)
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    return path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
         m.add_arguments(p)
+        p.add_argument("--no-compile-cache", action="store_true",
+                       help="do not read or write the persistent compilation cache "
+                       f"({compile_cache_dir()}; also: {NO_CACHE_ENV}=1)")
         p.set_defaults(_run=m.run)
     return parser
 
@@ -114,6 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     name = f"cte-jax {args.command}"
+    enable_compile_cache(disabled=args.no_compile_cache)
     with _cli_environment():
         try:
             return int(args._run(args) or 0)
@@ -136,8 +191,6 @@ def entry(argv: Sequence[str] | None = None) -> None:
     interrupt, can crash the interpreter's normal shutdown (seen as SIGSEGV instead
     of status 130).
     """
-    import os
-
     code = main(argv)
     if code == EXIT_INTERRUPTED:
         sys.stdout.flush()

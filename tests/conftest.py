@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
 import pytest
 
-import cte_jax  # noqa: F401  (enables float64 before any test builds arrays)
+# The command line's persistent compilation cache (in the user's cache directory) stays
+# off in tests, in-process and in the commands they start (which inherit this).
+os.environ["CTE_JAX_NO_COMPILE_CACHE"] = "1"
+
+import cte_jax  # noqa: E402, F401  (enables float64 before any test builds arrays)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 COLEBANK = SHARED / "data" / "colebank2021"

@@ -224,8 +224,10 @@ def run(args: argparse.Namespace) -> int:
                f"{steps} steps per period …")
     tol = SolverSettings().tol_mmhg2
     progress = prog.convergence(args.max_periods, tol)
+    # With --quiet no progress callback goes into the program: a program with a host
+    # callback is never stored in the persistent compilation cache.
     settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
-                              progress=progress)
+                              progress=None if args.quiet else progress)
     fn = jax.jit(lambda m: simulate(m, settings=settings))
     t0 = time.perf_counter()
     compiled = fn.lower(model).compile()
