@@ -557,7 +557,9 @@ def status_name(status: Any) -> str:
     try:
         return Status(code).name.lower()
     except ValueError:
-        return f"status_{code}"
+        from ..treatment.search import TASK_FAILED
+
+        return "task_failed" if code == TASK_FAILED else f"status_{code}"
 
 
 def failure_label(status: Any) -> str | None:

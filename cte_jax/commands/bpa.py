@@ -20,11 +20,19 @@ progress bar). Writes into `--out`:
 
 A search interrupted (Ctrl-C, a crash) and started again with the same arguments
 continues with the chunks not yet written.
+
+With `--scheduler local:N` (N worker processes on this machine) or `--scheduler
+ADDRESS` (a running Dask scheduler) each chunk is a Dask task
+([`cte_jax.treatment.cluster`][cte_jax.treatment.cluster]); this process still does
+the setup, writes every chunk file and the results, so resume and the files are those
+of the in-process search. The workers share JAX's compilation cache (`--compile-cache`,
+default `OUT/.jax-cache`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -93,6 +101,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
     p.add_argument("--no-resume", action="store_true",
                    help="start the search over (an existing run also needs --overwrite)")
+    p.add_argument("--scheduler", metavar="local:N|ADDRESS", default=None,
+                   help="run each chunk as a task on a Dask cluster: local:N starts N worker "
+                   "processes on this machine (one thread each), an address "
+                   "(tcp://host:8786) uses a running scheduler whose workers import this "
+                   "cte_jax; default: in this process. Needs pip install 'cte_jax[cluster]'")
+    p.add_argument("--compile-cache", metavar="DIR", default=None,
+                   help="with --scheduler: JAX's persistent compilation cache shared by the "
+                   "workers, so a new or restarted worker does not compile again (default "
+                   "OUT/.jax-cache; on a cluster a directory every node sees)")
     add_out_argument(p, required=True,
                      help="output directory; rerunning the same search there resumes it")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
@@ -138,7 +155,8 @@ def _use_cpu_devices(n: int) -> int:
     return want
 
 
-ENTRIES = ("chunks", "search.json", "bpa_results.csv", "ranking.csv", "summary.json", "figures")
+ENTRIES = ("chunks", "search.json", "bpa_results.csv", "ranking.csv", "summary.json", "figures",
+           ".jax-cache")
 """Everything `cte-jax bpa` may write into its `--out` directory (besides the marker)."""
 
 
@@ -206,7 +224,34 @@ def _tissue(args, base):
 
 
 def run(args: argparse.Namespace) -> int:
-    """Execute the command."""
+    """Execute the command (in this process, or its chunks on a Dask cluster)."""
+    if args.scheduler is None:
+        if args.compile_cache is not None:
+            raise CommandError("--compile-cache is for the workers of --scheduler")
+        return _run(args, None)
+    from ..treatment import cluster
+
+    try:
+        cluster.parse_scheduler(args.scheduler)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    if args.cpu_devices < 0:
+        raise CommandError(f"--cpu-devices must be ≥ 0, got {args.cpu_devices}")
+    try:
+        opened = cluster.open_client(args.scheduler)
+        client = opened.__enter__()
+    except ImportError as exc:
+        raise CommandError(str(exc)) from None
+    except OSError as exc:
+        raise CommandError(f"--scheduler {args.scheduler}: {exc}") from None
+    with contextlib.ExitStack() as stack:
+        stack.push(opened.__exit__)
+        # a worker is one thread: one JAX CPU device unless --cpu-devices says otherwise
+        setup = cluster.WorkerSetup(None, cpu_devices=args.cpu_devices or 1)
+        return _run(args, cluster.DaskChunks(client, setup))
+
+
+def _run(args: argparse.Namespace, executor) -> int:
     import jax
     import jax.numpy as jnp
 
@@ -228,10 +273,13 @@ def run(args: argparse.Namespace) -> int:
     if args.chunk is not None and args.chunk < 1:
         raise CommandError(f"--chunk must be ≥ 1, got {args.chunk}")
     _use_cpu_devices(args.cpu_devices)
-    if args.chunk is None:
+    if args.chunk is None and executor is None:
         import jax
 
         args.chunk = default_chunk(jax.devices())
+    elif args.chunk is None:  # the workers' devices
+        args.chunk = executor.n_devices * (1 if executor.platform == "cpu" else 8)
+    n_devices = len(jax.devices()) if executor is None else executor.n_devices
     t_start = time.perf_counter()
     base, lesions, inflow, conv = _base(args)
     n = len(lesions)
@@ -250,7 +298,7 @@ def run(args: argparse.Namespace) -> int:
 
     search_settings = _settings(args, steps, conv)
     target = _check_out(args, planned_manifest(weights, chunk_size=args.chunk,
-                                               n_devices=len(jax.devices()),
+                                               n_devices=n_devices,
                                                settings=search_settings))
     prog = Progress(NAME, quiet=args.quiet)
     prog.stage("setup", f"setup: case {args.scenario} with {n} lesions, {len(combos)} "
@@ -289,14 +337,25 @@ def run(args: argparse.Namespace) -> int:
     fn = bpa.make_batch_metrics(plan, settings, initial=pre.final_state, perfusion=perfusion)
     t_setup = time.perf_counter() - t_start
     out = claim_resumable_dir(target, NAME, ENTRIES)
-    prog.stage("search", f"search: compiling one chunk of {args.chunk}, then every chunk "
-               f"(results in {out}/chunks, resumable) …")
+    if executor is None:
+        prog.stage("search", f"search: compiling one chunk of {args.chunk}, then every chunk "
+                   f"(results in {out}/chunks, resumable) …")
+    else:
+        _prepare_workers(args, executor, out, plan, settings, pre, perfusion)
+        prog.stage("search", f"search: chunks of {args.chunk} as tasks on {args.scheduler} "
+                   f"(results in {out}/chunks, resumable; compilation cache "
+                   f"{executor.setup.compile_cache}) …")
     counter = prog.counter(len(combos), "treatments")
     try:
         res = run_search(fn, weights, chunk_size=args.chunk, out_dir=out, resume=target.resume,
-                         treatments=combos, settings=search_settings, on_chunk=counter)
+                         treatments=combos, settings=search_settings, on_chunk=counter,
+                         executor=executor)
     finally:
         counter.close()
+    lost = res.stats.get("chunks_failed") or []
+    for c in lost:
+        print(f"cte-jax bpa: warning: chunk {c['chunk']} (treatments {c['rows'][0]}–"
+              f"{c['rows'][1] - 1}) failed on every try: {c['error']}", file=sys.stderr)
     prog.stage("figures", "ranking and figures …")
     criteria = ("mpap", "r_mpa", "kl") if perfusion is not None else ("mpap", "r_mpa")
     base_vals = {c: float(baseline[c]) for c in criteria}
@@ -349,7 +408,12 @@ def run(args: argparse.Namespace) -> int:
         _figures(out, plan, pre, post, post_m, set(int(x) for x in combos[best]), cm, geo,
                  lungs, perfusion, normo)
     _write_atomic(out / "summary.json", __import__("json").dumps(to_jsonable(summary), indent=1))
-    write_marker(out, NAME, entries=ENTRIES, complete=True)
+    write_marker(out, NAME, entries=ENTRIES, complete=not lost)
+    if lost:
+        rows = sum(c["rows"][1] - c["rows"][0] for c in lost)
+        raise CommandError(f"{len(lost)} chunk(s) failed on every try: their {rows} "
+                           "treatment(s) have status task_failed in bpa_results.csv; rerun "
+                           "the same command to compute them")
     if args.json:
         print_json(summary)
     else:
@@ -362,6 +426,22 @@ def run(args: argparse.Namespace) -> int:
                     f"{b['mpap']:.2f} mmHg")
         print(msg)
     return 0
+
+
+def _prepare_workers(args, executor, out: Path, plan, settings, pre, perfusion) -> None:
+    """Give the workers the recipe of the chunk function and the compilation cache.
+
+    The recipe is data the driver computed (plan, settings, warm start, KL baseline),
+    not the command's arguments: the workers need neither the input files nor the
+    setup runs, and compute from exactly the driver's warm start.
+    """
+    from ..treatment import bpa, cluster
+
+    cache = Path(args.compile_cache).resolve() if args.compile_cache else out / ".jax-cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    recipe = cluster.Recipe(bpa.make_batch_metrics, (plan, settings),
+                            {"initial": pre.final_state, "perfusion": perfusion})
+    executor.prepare(recipe, cluster.WorkerSetup(str(cache), executor.setup.cpu_devices))
 
 
 FIGURE_RUN_ATOL = 1e-6

@@ -24,6 +24,13 @@ and writes one CSV row per treatment. It knows nothing about the physics:
   multiple of the device count. Under `jax.distributed.initialize()` the devices of all
   hosts take part; process 0 writes the files.
 
+- **other machines**: with `executor` (e.g. a Dask cluster,
+  [`cte_jax.treatment.cluster`][cte_jax.treatment.cluster]) each chunk is one task run
+  elsewhere; this process still writes every chunk file and the CSV, so resume and the
+  results are those of the in-process search. A chunk whose task fails on every retry
+  is kept as rows with status [`TASK_FAILED`][cte_jax.treatment.search.TASK_FAILED]
+  (not written as a chunk file: the next run computes it again).
+
 `metric_fn` must be **member-wise**: output row i depends only on input row i (true of
 `jax.vmap` of a per-treatment function). It is called with per-device blocks of
 `chunk_size / n_devices` rows.
@@ -43,7 +50,7 @@ import sys
 import time
 import warnings
 import zipfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +75,9 @@ __all__ = [
     "MANIFEST",
     "RESULTS_CSV",
     "STATUS_KEY",
+    "TASK_FAILED",
+    "ChunkExecutor",
+    "ChunkProgram",
     "SearchError",
     "SearchResult",
     "read_results_csv",
@@ -84,6 +94,9 @@ CHUNK_DIR = "chunks"
 """Sub-directory of `out_dir` holding the per-chunk result files."""
 STATUS_KEY = "status"
 """Output of `metric_fn` read as the member's integer status code (0 = success)."""
+TASK_FAILED = -1
+"""Status of the rows of a chunk whose task failed on every retry (executor runs only):
+no result, `ok = 0`, floating-point outputs NaN, other outputs 0."""
 
 _FORMAT = "cte_jax.treatment.search/1"
 _AXIS = "batch"
@@ -129,6 +142,126 @@ class SearchResult:
     def failed(self) -> np.ndarray:
         """Row indices of the failed members (`ok` false)."""
         return np.flatnonzero(~self.ok)
+
+
+class ChunkProgram:
+    """`metric_fn` compiled for one chunk shape, sharded over `devices`.
+
+    What one process runs per chunk: the in-process search and every worker of an
+    executor use this class, so both compute with the same program.
+
+    Attributes:
+        size: Rows per chunk (a multiple of the device count).
+        spec: Output structure `[[name, trailing shape, dtype]]`.
+    """
+
+    def __init__(
+        self, metric_fn: MetricFn, size: int, n_lesions: int, devices: Sequence[jax.Device]
+    ):
+        n_dev = len(devices)
+        if size % n_dev:
+            raise SearchError(f"chunk size {size} is not a multiple of {n_dev} devices")
+        self.size = size
+        self.dtype = jnp.asarray(0.0).dtype
+        mesh = Mesh(np.array(list(devices)), (_AXIS,))
+        self.sharding = NamedSharding(mesh, PartitionSpec(_AXIS))
+        local = size // n_dev
+
+        def checked(x: jax.Array) -> dict[str, jax.Array]:
+            out = metric_fn(x)
+            _output_spec(out, local)  # static shape checks, before shard_map's own
+            return dict(out)
+
+        sharded = _shard_map(
+            checked, mesh=mesh, in_specs=PartitionSpec(_AXIS), out_specs=PartitionSpec(_AXIS),
+            **_SHARD_MAP_KW,
+        )  # fmt: skip
+        jitted = jax.jit(sharded, in_shardings=self.sharding, out_shardings=self.sharding)
+        self._traced = jitted.trace(
+            jax.ShapeDtypeStruct((size, n_lesions), self.dtype, sharding=self.sharding)
+        )
+        self.spec = _output_spec(self._traced.out_info, size)
+        self._compiled: Any = None
+
+    def compile(self) -> None:
+        """Compile (once; also done by the first call)."""
+        if self._compiled is None:
+            self._compiled = self._traced.lower().compile()
+
+    def __call__(self, rows: np.ndarray) -> tuple[dict[str, np.ndarray], float]:
+        """Outputs for 1 … `size` weight rows (host arrays) and the seconds it took."""
+        self.compile()
+        n = len(rows)
+        block = np.asarray(rows).astype(self.dtype)  # float64 under cte_jax (x64 enabled)
+        if n < self.size:  # pad with copies of the last row; dropped below
+            pad = np.repeat(block[-1:], self.size - n, axis=0)
+            block = np.concatenate([block, pad])
+        t1 = time.perf_counter()
+        x = jax.make_array_from_callback(block.shape, self.sharding, lambda idx, v=block: v[idx])
+        out = {k: v[:n] for k, v in _fetch(self._compiled(x)).items()}
+        return out, time.perf_counter() - t1
+
+
+def output_spec(metric_fn: MetricFn, size: int, n_devices: int, n_lesions: int) -> list[list[Any]]:
+    """The output structure of `metric_fn` for chunks of `size` rows over `n_devices`
+    (traced abstractly: nothing is compiled or run)."""
+    local = size // n_devices
+    dtype = jnp.asarray(0.0).dtype
+    info = jax.eval_shape(lambda x: dict(metric_fn(x)),
+                          jax.ShapeDtypeStruct((local, n_lesions), dtype))  # fmt: skip
+    return _output_spec(info, local)
+
+
+class ChunkExecutor:
+    """Where the chunks of a search run when not in this process (interface).
+
+    Attributes:
+        n_devices: Devices each task shards its chunk over (the chunk size is rounded
+            to a multiple of it).
+    """
+
+    n_devices: int = 1
+
+    def map_chunks(
+        self, size: int, blocks: Sequence[tuple[int, np.ndarray]]
+    ) -> Iterator[tuple[int, dict[str, np.ndarray] | BaseException, float]]:
+        """Evaluate chunks `(index, weight rows)`; yield `(index, outputs, seconds)` in
+        any order as they finish, the outputs an exception for a chunk that failed on
+        every retry. Closing the iterator cancels what is still pending."""
+        raise NotImplementedError
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-serialisable facts for the search statistics."""
+        return {}
+
+
+def _in_process(
+    program: ChunkProgram, w: np.ndarray, bounds: list[tuple[int, int]], todo: np.ndarray
+) -> Iterator[tuple[int, dict[str, np.ndarray], float]]:
+    for i in todo:
+        a, b = bounds[i]
+        out, seconds = program(w[a:b])
+        yield int(i), out, seconds
+
+
+def _failed_rows(n: int, spec: list[list[Any]]) -> dict[str, np.ndarray]:
+    """Outputs of rows with no result: NaN floats, zeros, status TASK_FAILED."""
+    out = {}
+    for name, shape, dtype in spec:
+        a = np.zeros((n, *shape), dtype=np.dtype(dtype))
+        if _is_float(dtype):
+            a[...] = np.nan
+        if name == STATUS_KEY:
+            a[...] = TASK_FAILED
+        out[name] = a
+    if STATUS_KEY not in out:
+        out[STATUS_KEY] = np.full(n, TASK_FAILED, dtype=np.int64)
+    return out
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def _round_chunk(chunk_size: int, n_rows: int, n_devices: int) -> int:
@@ -336,6 +469,7 @@ def run_search(
     results_name: str = RESULTS_CSV,
     settings: Mapping[str, Any] | None = None,
     on_chunk: Callable[..., None] | None = None,
+    executor: ChunkExecutor | None = None,
 ) -> SearchResult:
     """Evaluate `metric_fn` on every treatment, in resumable chunks, over all devices.
 
@@ -368,6 +502,14 @@ def run_search(
         on_chunk: Progress callback `f(rows_done, note)` (instead of the tqdm bar):
             called once before the first chunk with the rows already on disk, then
             after every chunk computed, `note` naming the failures so far.
+        executor: Runs the chunks elsewhere (a
+            [`ChunkExecutor`][cte_jax.treatment.search.ChunkExecutor], e.g.
+            [`DaskChunks`][cte_jax.treatment.cluster.DaskChunks]); `metric_fn` is then
+            only traced here, for its output shapes (the executor builds its own copy),
+            `devices` is ignored and the chunk size is rounded to the executor's
+            `n_devices`. Chunk files and the CSV are still written here. A chunk the
+            executor reports failed gets status `TASK_FAILED` in every row and is
+            listed in `stats["chunks_failed"]`.
 
     Returns:
         A [`SearchResult`][cte_jax.treatment.search.SearchResult]. The CSV has the
@@ -392,30 +534,22 @@ def run_search(
         treatments = validate_combos(treatments, n_lesions)
         if treatments.shape[0] != n_rows:
             raise SearchError(f"{treatments.shape[0]} treatments for {n_rows} weight rows")
-    devices = list(jax.devices() if devices is None else devices)
-    if not devices:
-        raise SearchError("no devices to run on")
-    n_dev = len(devices)
-    size = _round_chunk(chunk_size, n_rows, n_dev)
+    if executor is not None:
+        if jax.process_count() > 1:
+            raise SearchError("an executor and jax.distributed cannot be combined")
+        n_dev = int(executor.n_devices)
+        size = _round_chunk(chunk_size, n_rows, n_dev)
+        spec = output_spec(metric_fn, size, n_dev, n_lesions)
+        program = None
+    else:
+        devices = list(jax.devices() if devices is None else devices)
+        if not devices:
+            raise SearchError("no devices to run on")
+        n_dev = len(devices)
+        size = _round_chunk(chunk_size, n_rows, n_dev)
+        program = ChunkProgram(metric_fn, size, n_lesions, devices)
+        spec = program.spec
     n_chunks = math.ceil(n_rows / size)
-    dtype = jnp.asarray(0.0).dtype
-
-    mesh = Mesh(np.array(devices), (_AXIS,))
-    sharding = NamedSharding(mesh, PartitionSpec(_AXIS))
-    local = size // n_dev
-
-    def checked(x: jax.Array) -> dict[str, jax.Array]:
-        out = metric_fn(x)
-        _output_spec(out, local)  # static shape checks, before shard_map's own
-        return dict(out)
-
-    sharded = _shard_map(
-        checked, mesh=mesh, in_specs=PartitionSpec(_AXIS), out_specs=PartitionSpec(_AXIS),
-        **_SHARD_MAP_KW,
-    )  # fmt: skip
-    jitted = jax.jit(sharded, in_shardings=sharding, out_shardings=sharding)
-    traced = jitted.trace(jax.ShapeDtypeStruct((size, n_lesions), dtype, sharding=sharding))
-    spec = _output_spec(traced.out_info, size)
 
     bounds = [(i * size, min((i + 1) * size, n_rows)) for i in range(n_chunks)]
     hashes = [_digest(w[a:b]) for a, b in bounds]
@@ -442,31 +576,38 @@ def run_search(
         todo = np.asarray(multihost_utils.broadcast_one_to_all(todo)).astype(bool)
         results = [None if t else r for t, r in zip(todo, results)]
 
-    compile_s = run_s = 0.0
+    compile_s = run_s = task_s = 0.0
     n_computed = n_failed = 0
+    failed_chunks: list[dict[str, Any]] = []
     if todo.any():
-        t0 = time.perf_counter()
-        compiled = traced.lower().compile()
-        compile_s = time.perf_counter() - t0
         done_rows = sum(b - a for (a, b), t in zip(bounds, todo) if not t)
+        if program is not None:
+            t0 = time.perf_counter()
+            program.compile()
+            compile_s = time.perf_counter() - t0
         bar = _progress_bar(progress and writer and on_chunk is None, n_rows, done_rows)
         if on_chunk is not None and writer:
             on_chunk(done_rows)
+        if program is not None:
+            outcomes = _in_process(program, w, bounds, np.flatnonzero(todo))
+        else:
+            outcomes = executor.map_chunks(
+                size, [(int(i), w[bounds[i][0] : bounds[i][1]]) for i in np.flatnonzero(todo)]
+            )
+        t_loop = time.perf_counter()
         try:
-            for i in np.flatnonzero(todo):
+            for i, out, seconds in outcomes:
                 a, b = bounds[i]
-                block = w[a:b].astype(dtype)  # float64 under cte_jax (x64 enabled)
-                if b - a < size:  # pad with copies of the last row; dropped below
-                    pad = np.repeat(block[-1:], size - (b - a), axis=0)
-                    block = np.concatenate([block, pad])
-                t1 = time.perf_counter()
-                x = jax.make_array_from_callback(block.shape, sharding, lambda idx, v=block: v[idx])
-                out = {k: v[: b - a] for k, v in _fetch(compiled(x)).items()}
-                run_s += time.perf_counter() - t1
-                if writer and chunk_paths[i] is not None:
-                    _write_chunk(chunk_paths[i], a, b, hashes[i], out)
+                if isinstance(out, BaseException):  # no result: rows kept, not written
+                    failed_chunks.append({"chunk": int(i), "rows": [a, b],
+                                          "error": _one_line(out)})  # fmt: skip
+                    out = _failed_rows(b - a, spec)
+                else:
+                    task_s += seconds
+                    n_computed += b - a
+                    if writer and chunk_paths[i] is not None:
+                        _write_chunk(chunk_paths[i], a, b, hashes[i], out)
                 results[i] = out
-                n_computed += b - a
                 n_failed += int((~_failure_mask(out, spec)[1]).sum())
                 done_rows += b - a
                 if bar is not None:
@@ -475,8 +616,14 @@ def run_search(
                 if on_chunk is not None and writer:
                     on_chunk(done_rows, f"{n_failed} failed" if n_failed else "")
         finally:
+            close = getattr(outcomes, "close", None)
+            if close is not None:
+                close()
             if bar is not None:
                 bar.close()
+        # in process: seconds computing; elsewhere: wall time of the search (the tasks'
+        # own seconds are `task_s`)
+        run_s = task_s if program is not None else time.perf_counter() - t_loop
 
     if jax.process_count() > 1 and out_path is not None:
         from jax.experimental import multihost_utils
@@ -514,6 +661,10 @@ def run_search(
         "run_s": run_s,
         "treatments_per_s": n_computed / run_s if run_s > 0 else float("nan"),
     }
+    if executor is not None:
+        stats["task_s"] = task_s
+        stats["executor"] = executor.describe()
+        stats["chunks_failed"] = failed_chunks
     return SearchResult(w, treatments, metrics, status, ok, csv_path, stats)
 
 
