@@ -47,6 +47,7 @@ nav:
   - Scenarios: scenarios.md
   - Analysis: analysis.md
   - Virtual BPA: bpa.md
+  - Searches on a cluster: cluster.md
   - Selection and inference: select_infer.md
   - Conventions: conventions.md
   - Command line: cli.md

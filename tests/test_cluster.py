@@ -148,8 +148,9 @@ def test_bpa_on_local_cluster_survives_a_killed_worker_and_an_interrupt(tmp_path
     """`bpa --scheduler local:2`, 8 treatments, against the in-process run: a worker
     killed (SIGKILL) mid-run, then the driver interrupted (SIGINT) once half the chunks
     are written; the rerun resumes and its bpa_results.csv is the in-process one, byte
-    for byte. One compilation cache for all runs (the workers load the in-process
-    run's program: the same program, hence the same key)."""
+    for byte, and its fresh workers load the chunk program from the compilation cache
+    instead of compiling it (one cache for all runs; it also spares the drivers' setup
+    compilations)."""
     import psutil
 
     combos = tmp_path / "combos.csv"
@@ -160,9 +161,15 @@ def test_bpa_on_local_cluster_survives_a_killed_worker_and_an_interrupt(tmp_path
                                           os.environ.get("PYTHONPATH", "")])}  # fmt: skip
     cmd = [sys.executable, "-c", _SMALL.format(tests=str(Path(__file__).parent)), *BPA_ARGS,
            "--combos", str(combos)]  # fmt: skip
+    t0 = time.perf_counter()
+
+    def mark(what: str) -> None:
+        print(f"[{time.perf_counter() - t0:6.1f} s] {what}", flush=True)
+
     ref = tmp_path / "ref"
     subprocess.run([*cmd, "--out", str(ref)], check=True, capture_output=True, env=env)
     expected = (ref / "bpa_results.csv").read_text()
+    mark("in-process run")
 
     out = tmp_path / "dask"
     dask_cmd = [*cmd, "--scheduler", "local:2", "--compile-cache", str(cache), "--out", str(out)]
@@ -176,14 +183,17 @@ def test_bpa_on_local_cluster_survives_a_killed_worker_and_an_interrupt(tmp_path
     try:
         assert proc.stdout.readline().strip() == "ready"
         assert _wait(lambda: written() >= 1, proc), proc.communicate()[1]
+        mark("first chunk on the cluster")
         workers = _workers(proc.pid)
         assert len(workers) == 2, workers
         os.kill(workers[0], signal.SIGKILL)  # mid-run: the other chunks are in flight
         assert _wait(lambda: written() >= 4, proc), proc.communicate()[1]
         alive = _workers(proc.pid)
         assert workers[0] not in alive
+        mark("4 chunks; SIGINT")
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
+        mark("driver ended")
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -196,17 +206,23 @@ def test_bpa_on_local_cluster_survives_a_killed_worker_and_an_interrupt(tmp_path
                 and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]  # workers ended
     n_before = written()
     assert 4 <= n_before <= 8
+    programs = sorted(cache.glob("jit_checked-*"))  # the chunk program, compiled once
+    assert programs
 
     rerun = subprocess.run(dask_cmd, capture_output=True, text=True, env=env)
+    mark("resumed")
     assert rerun.returncode == 0, rerun.stderr
     assert (out / "bpa_results.csv").read_text() == expected
     stats = json.loads((out / "summary.json").read_text())["search"]
     assert stats["chunks_resumed"] == n_before and stats["chunks_failed"] == []
     assert stats["executor"]["tasks"] == 8 - n_before
+    # the new workers loaded the program from the cache: nothing new compiled
+    assert sorted(cache.glob("jit_checked-*")) == programs
     assert sorted(p.name for p in chunks.iterdir()) == sorted(
         p.name for p in (ref / "chunks").iterdir())
     for f in (ref / "chunks").iterdir():  # every chunk's arrays, bit for bit
         with np.load(f) as a, np.load(chunks / f.name) as b:
             assert sorted(a.files) == sorted(b.files)
-            assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a.files), f.name
+            assert all(np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f")
+                       for k in a.files), f.name
     assert not [p for p in out.rglob("*") if ".tmp-" in p.name]

@@ -269,7 +269,10 @@ class DaskChunks(ChunkExecutor):
                     self.client.cancel([f for _, _, f in running.values()], force=True)
 
     def describe(self) -> dict[str, Any]:
-        """Scheduler address, worker platform and devices, per-task timing summary."""
+        """Scheduler address, worker platform and devices, tasks (failed), workers used;
+        seconds computing in all, each worker's start-up (building its chunk program:
+        compiling or loading it from the cache) and the median seconds a task spent
+        elsewhere than computing (queue, transfer, start-up)."""
         ok = [t for t in self.tasks if "compute_s" in t]
         info: dict[str, Any] = {
             "kind": "dask", "scheduler": self.client.scheduler.address,
@@ -279,7 +282,8 @@ class DaskChunks(ChunkExecutor):
         }  # fmt: skip
         if ok:
             info["compute_s"] = float(sum(t["compute_s"] for t in ok))
-            info["overhead_s_per_task"] = float(
+            info["startup_s"] = [float(t["build_s"]) for t in ok if t["build_s"] > 0]
+            info["median_s_outside_compute"] = float(
                 np.median([t["wall_s"] - t["compute_s"] for t in ok])
             )
         return info
