@@ -16,9 +16,12 @@ the steady state without the start-up), the ratio to in process (goal ≥ 0.9), 
 start-up (building the chunk program: compile or cache load), and the scheduling
 overhead per chunk: worker seconds not spent computing or starting up, per chunk,
 `(W · wall − Σ compute − Σ start-up) / chunks`. The results must equal the in-process
-ones bit for bit (checked).
+ones: bit for bit when each process has the same devices and chunk (here in process
+one chunk of two over two devices, on the workers one treatment on one device: the
+largest difference of any metric is reported; `tests/test_cluster.py` checks the bit
+identity with `--cpu-devices 1 --chunk 1`).
 
-    python benchmarks/cluster.py [--treatments 24] [--steps 4096] [--periods 2] [--workers 2]
+    python benchmarks/cluster.py [--treatments 16] [--steps 16384] [--periods 1] [--workers 2]
 """
 
 from __future__ import annotations
@@ -39,9 +42,9 @@ def _log(msg: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--treatments", type=int, default=24, help="first rows of C(20, 3)")
-    ap.add_argument("--steps", type=int, default=4096, help="steps per period")
-    ap.add_argument("--periods", type=int, default=2, help="fixed warm periods per treatment")
+    ap.add_argument("--treatments", type=int, default=16, help="first rows of C(20, 3)")
+    ap.add_argument("--steps", type=int, default=16384, help="steps per period (the reference)")
+    ap.add_argument("--periods", type=int, default=1, help="fixed warm periods per treatment")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", metavar="FILE", help="also write the results here")
     args = ap.parse_args()
@@ -79,6 +82,7 @@ def main() -> None:
                          progress=False)  # fmt: skip
         res["in_process"] = {"devices": len(jax.devices()), "chunk": ref.stats["chunk_size"],
                              "compile_s": ref.stats["compile_s"], "run_s": ref.stats["run_s"],
+                             "failed": int(ref.stats["n_failed"]),
                              "treatments_per_s": len(w) / ref.stats["run_s"]}  # fmt: skip
         _log(json.dumps(res["in_process"]))
         recipe = Recipe(bpa.make_batch_metrics, (plan, settings), {"initial": pre.final_state})
@@ -92,6 +96,8 @@ def main() -> None:
                 out = tmp / label
                 r = run_search(fn, w, chunk_size=1, out_dir=out, executor=ex, progress=False)
                 same = (out / "bpa_results.csv").read_bytes() == ref.path.read_bytes()
+                diff = max(float(np.nanmax(np.abs(r.metrics[k] - ref.metrics[k])))
+                           for k in ref.metrics if ref.metrics[k].dtype.kind == "f")  # fmt: skip
                 ok = [t for t in ex.tasks if "compute_s" in t]
                 starts = [t["build_s"] for t in ok if t["build_s"] > 0]
                 wall = r.stats["run_s"]
@@ -104,7 +110,8 @@ def main() -> None:
                     "treatments_per_s": len(w) / wall,
                     "steady_treatments_per_s": len(w) / steady,
                     "overhead_s_per_chunk": (n_workers * wall - compute - sum(starts)) / len(ok),
-                    "equals_in_process": same,
+                    "identical_csv": same, "max_abs_diff": diff,
+                    "failed": int(r.stats["n_failed"]),
                 }  # fmt: skip
                 entry["ratio_to_in_process"] = (entry["treatments_per_s"]
                                                 / res["in_process"]["treatments_per_s"])

@@ -64,6 +64,17 @@ def test_parse_scheduler():
             parse_scheduler(bad)
 
 
+def test_bpa_scheduler_argument_errors_are_one_line(tmp_path, capsys):
+    from cte_jax import cli
+
+    base = ["bpa", "--k", "2", "--out", str(tmp_path / "o")]
+    assert cli.main([*base, "--compile-cache", str(tmp_path / "c")]) == 1
+    assert "--compile-cache is for the workers of --scheduler" in capsys.readouterr().err
+    assert cli.main([*base, "--scheduler", "local:0"]) == 1
+    assert "write local:N with N ≥ 1" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()
+
+
 def test_local_cluster_search_equals_in_process_and_keeps_failed_chunks(tmp_path):
     """One worker process (the slow test runs two): the same CSV bytes as in process; a chunk failing on every
     retry is kept as rows with status task_failed (not written, so a rerun computes it)."""
