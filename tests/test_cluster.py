@@ -56,6 +56,12 @@ def toy_metrics(poison: tuple[float, ...] | None = None):
     return jax.vmap(member)
 
 
+def _worker_setup():
+    from cte_jax.treatment import cluster
+
+    return cluster._CONFIGURED.get("setup")
+
+
 def test_parse_scheduler():
     assert parse_scheduler("local:3") == ("local", 3)
     assert parse_scheduler("tcp://10.0.0.1:8786") == ("address", "tcp://10.0.0.1:8786")
@@ -83,8 +89,10 @@ def test_local_cluster_search_equals_in_process_and_keeps_failed_chunks(tmp_path
                      devices=jax.devices()[:1], progress=False)  # fmt: skip
     poison = tuple(float(x) for x in w[5])
     with open_client("local:1") as client:
-        ex = DaskChunks(client, WorkerSetup(str(tmp_path / "cache")), retries=1)
+        setup = WorkerSetup(str(tmp_path / "cache"))
+        ex = DaskChunks(client, setup, retries=1)
         assert ex.n_devices == 1 and ex.platform == jax.devices()[0].platform
+        assert list(client.run(_worker_setup).values()) == [setup]  # configured
         ex.prepare(Recipe(toy_metrics))
         res = run_search(toy_metrics(), w, chunk_size=2, out_dir=tmp_path / "dask",
                          executor=ex, progress=False)  # fmt: skip

@@ -44,7 +44,10 @@ import numpy as np
 
 from .search import ChunkExecutor, ChunkProgram
 
-__all__ = ["DaskChunks", "Recipe", "WorkerSetup", "open_client", "parse_scheduler", "run_chunk"]
+__all__ = [
+    "DaskChunks", "JaxSetupPlugin", "Recipe", "WorkerSetup", "configure_worker", "open_client",
+    "parse_scheduler", "probe", "run_chunk",
+]  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,21 +151,23 @@ def probe(setup: WorkerSetup) -> dict[str, Any]:
             "pid": os.getpid()}  # fmt: skip
 
 
-def _plugin_class():
-    from distributed import WorkerPlugin
+try:  # the plugin must be a WorkerPlugin; Dask is optional
+    from distributed import WorkerPlugin as _PluginBase
+except ImportError:  # pragma: no cover - without Dask nothing here is used
+    _PluginBase = object  # type: ignore[assignment,misc]
 
-    class JaxSetupPlugin(WorkerPlugin):
-        """Configures JAX (devices, compilation cache) when a worker starts."""
 
-        name = "cte-jax-setup"
+class JaxSetupPlugin(_PluginBase):  # type: ignore[misc,valid-type]
+    """Configures JAX (devices, compilation cache) when a worker starts (every worker,
+    also those that join or restart later)."""
 
-        def __init__(self, setup: WorkerSetup):
-            self.setup_ = setup
+    name = "cte-jax-setup"
 
-        def setup(self, worker) -> None:  # noqa: ARG002 - the plugin signature
-            configure_worker(self.setup_)
+    def __init__(self, setup: WorkerSetup):
+        self.worker_setup = setup
 
-    return JaxSetupPlugin
+    def setup(self, worker) -> None:  # noqa: ARG002 - the plugin signature
+        configure_worker(self.worker_setup)
 
 
 def parse_scheduler(text: str) -> tuple[str, int | str]:
@@ -210,7 +215,7 @@ class DaskChunks(ChunkExecutor):
 
     def _register(self, setup: WorkerSetup) -> None:
         self.setup = setup
-        self.client.register_plugin(_plugin_class()(setup), name="cte-jax-setup")
+        self.client.register_plugin(JaxSetupPlugin(setup), name="cte-jax-setup")
 
     def prepare(self, recipe: Recipe, setup: WorkerSetup | None = None) -> None:
         """The metric function's recipe; a changed `setup` is applied to every worker."""
