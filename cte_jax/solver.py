@@ -37,6 +37,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
@@ -105,6 +106,14 @@ class SolverSettings:
             its flow scale; 0 always runs `lesion_iters` iterations.
         progress: Optional host callback `f(period, sse_mmhg2)` called after each
             period (via `jax.debug.callback`; for progress bars, not under vmap).
+        anderson: Depth m of Anderson mixing of the period map in the convergence
+            loop (0: off; ignored with `fixed_periods`). The state at each period
+            boundary is replaced by the combination of the last m + 1 period maps
+            whose inlet-pressure change is smallest in the least-squares sense
+            (`_anderson_mix`); the period after the convergence test first passes
+            is a plain one, so the reported period is an ordinary run of the model.
+            Memory: 2(m + 1) copies of the state. 2 reaches the periodic state in
+            about half the periods (benchmarks/README.md).
     """
 
     steps_per_period: int = 16384
@@ -122,6 +131,7 @@ class SolverSettings:
     newton_gradient: str = "implicit"
     lesion_stop_rtol: float = 1e-12
     progress: Callable[[int, float], None] | None = None
+    anderson: int = 0
 
     def __post_init__(self):
         if self.steps_per_period < 2:
@@ -149,6 +159,8 @@ class SolverSettings:
             )
         if not self.lesion_stop_rtol >= 0.0:
             raise ValueError(f"lesion_stop_rtol must be ≥ 0, got {self.lesion_stop_rtol}")
+        if not 0 <= self.anderson <= 8:
+            raise ValueError(f"anderson (mixing depth) must be 0 … 8, got {self.anderson}")
         if self.fixed_periods is not None and self.fixed_periods < 1:
             raise ValueError("fixed_periods must be ≥ 1")
         if self.junction_iters < 1 or self.outlet_iters < 1 or self.lesion_iters < 1:
@@ -1152,6 +1164,35 @@ def _period_runner(model: Model, settings: SolverSettings, lay: _Layout):
     return period_fn, init, inlet_p_mmhg, dt
 
 
+def _mixed_fields(st: _State) -> tuple[Any, ...]:
+    """The fields of the period-boundary state that Anderson mixing combines."""
+    return (st.q, st.a, st.outlet, st.outlet_block, st.jp, st.jph, st.jq)
+
+
+def _anderson_mix(
+    g_hist: Array, f_hist: Array, n_hist: Array, n_tail: int
+) -> Array:
+    """Anderson (type II) update from the last `n_hist` map values (rows, newest last).
+
+    With g_i = G(x_i) and f_i = g_i − x_i, returns g_k − ΔG γ where γ minimises
+    ‖f_k − ΔF γ‖ over the differences of consecutive rows. Only the last `n_tail`
+    entries of f (the inlet pressure over the period, mmHg — what the convergence
+    test measures) enter the least squares, so the units of the other fields do not
+    weight it. Rows older than `n_hist` are masked out (γ = 0 for them).
+    """
+    m = g_hist.shape[0] - 1
+    d_f = (f_hist[1:] - f_hist[:-1])[:, -n_tail:]  # [m, s]
+    d_g = g_hist[1:] - g_hist[:-1]  # [m, n]
+    live = jnp.arange(m) >= m - (n_hist - 1)  # the differences that exist yet
+    d_f = jnp.where(live[:, None], d_f, 0.0)
+    gram = d_f @ d_f.T
+    ridge = 1e-12 * jnp.trace(gram) + 1e-300
+    gram = gram + jnp.diag(jnp.where(live, ridge, 1.0))
+    gamma = jnp.linalg.solve(gram, d_f @ f_hist[-1, -n_tail:])
+    gamma = jnp.where(live & jnp.isfinite(gamma), gamma, 0.0)
+    return g_hist[-1] - gamma @ d_g
+
+
 def _layout_key(lay: _Layout) -> tuple[Any, ...]:
     """Static signature of a layout (a warm-start state must have the same)."""
     groups = tuple((g.kind, g.nodes.shape) for g in lay.groups)
@@ -1281,13 +1322,31 @@ def simulate(
         )
         converged = sse < settings.tol_mmhg2
     else:
+        depth = settings.anderson
+        vec0, unravel = jax.flatten_util.ravel_pytree((_mixed_fields(st0), prev0))
+
+        def mix(st_in, prev, st, pin, k, hist, plain):
+            """Anderson step: (next state, its reference inlet pressure, history)."""
+            g_hist, f_hist, n_hist = hist
+            x = jax.flatten_util.ravel_pytree((_mixed_fields(st_in), prev))[0]
+            g = jax.flatten_util.ravel_pytree((_mixed_fields(st), pin))[0]
+            use = k >= k_first  # the reference `prev` is a real period from here on
+            g_hist = jnp.where(use, jnp.concatenate([g_hist[1:], g[None]]), g_hist)
+            f_hist = jnp.where(use, jnp.concatenate([f_hist[1:], (g - x)[None]]), f_hist)
+            n_hist = jnp.where(use, jnp.minimum(n_hist + 1, depth + 1), n_hist)
+            fields, p_ref = unravel(_anderson_mix(g_hist, f_hist, n_hist, s_per))
+            cand = eqx.tree_at(_mixed_fields, st, fields)
+            ok = (n_hist >= 2) & ~plain & (st.status == Status.OK)
+            ok = ok & jnp.all(jnp.isfinite(cand.a) & (cand.a > 0)) & jnp.all(jnp.isfinite(cand.q))
+            nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), cand, st)
+            return nxt, jnp.where(ok, p_ref, pin), (g_hist, f_hist, n_hist)
 
         def cond(carry):
             return ~carry[5]
 
         def body(carry):
-            st, prev, _, k, _sse, _fin, triggered, conv = carry
-            st, rec = period_fn(st)
+            st_in, prev, _, k, _sse, _fin, triggered, conv, hist = carry
+            st, rec = period_fn(st_in)
             pin = inlet_p(rec)
             k = k + 1
             sse = jnp.where(k >= k_first, jnp.sum((pin - prev) ** 2), jnp.inf)
@@ -1297,8 +1356,16 @@ def simulate(
             finished = triggered | failed
             new_trig = triggered | hit | (k >= settings.max_periods)
             conv = jnp.where(triggered, conv, hit)
-            return (st, pin, rec, k, sse, finished, new_trig, conv)
+            ref = pin
+            if depth:  # the period after the test passes runs from the plain map
+                st, ref, hist = mix(st_in, prev, st, pin, k, hist, new_trig)
+            return (st, ref, rec, k, sse, finished, new_trig, conv, hist)
 
+        n_hist_rows = depth + 1 if depth else 1
+        hist0 = (jnp.zeros((n_hist_rows, vec0.size)), jnp.zeros((n_hist_rows, vec0.size)),
+                 jnp.zeros((), jnp.int32))  # fmt: skip
+        if not depth:
+            hist0 = ()
         carry0 = (
             st0,
             prev0,
@@ -1308,8 +1375,10 @@ def simulate(
             jnp.asarray(False),
             jnp.asarray(False),
             jnp.asarray(False),
+            hist0,
         )
-        st, pin, rec, periods, sse, _, _, converged = jax.lax.while_loop(cond, body, carry0)
+        st, ref, rec, periods, sse, _, _, converged, _ = jax.lax.while_loop(cond, body, carry0)
+        pin = inlet_p(rec)
     p, q, a = rec
     per = model.inflow.period
     periods0 = step0 // settings.steps_per_period

@@ -52,6 +52,38 @@ def positive_int(text: str) -> int:
     return value
 
 
+def nonnegative_int(text: str) -> int:
+    """argparse type: an integer ≥ 0 (checked while parsing, before any work)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or a positive integer, got {value}")
+    return value
+
+
+ANDERSON_DEFAULT = 2
+"""Anderson mixing depth of the convergence loop for the consistent convention."""
+
+
+def add_anderson_argument(p: argparse.ArgumentParser) -> None:
+    """Register `--anderson M` (see `anderson_depth`)."""
+    p.add_argument("--anderson", type=nonnegative_int, default=None, metavar="M",
+                   help="Anderson mixing depth of the periodic-state loop (0: off; default "
+                   f"{ANDERSON_DEFAULT}, and 0 with --convention colebank2021, which keeps "
+                   "the reference's plain period loop)")
+
+
+def anderson_depth(args: argparse.Namespace, convention: str) -> int:
+    """`--anderson`, or its default for the convention (0 for colebank2021: the
+    reference's plain loop, whose periodic state the reference tests match)."""
+    value = getattr(args, "anderson", None)
+    if value is not None:
+        return int(value)
+    return 0 if convention == "colebank2021" else ANDERSON_DEFAULT
+
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0 (checked while parsing, before any work)."""
     try:

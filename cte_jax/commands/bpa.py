@@ -35,6 +35,8 @@ import numpy as np
 from ..conventions import CONVENTIONS
 from ._common import (
     CommandError,
+    add_anderson_argument,
+    anderson_depth,
     deprecated,
     positive_float,
     positive_int,
@@ -96,6 +98,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_out_argument(p, required=True,
                      help="output directory; rerunning the same search there resumes it")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_anderson_argument(p)
     add_quiet_argument(p)
 
 
@@ -153,6 +156,8 @@ def _settings(args: argparse.Namespace, steps: int, conv: str) -> dict:
         "lesions": where(args.lesions), "convention": conv, "steps_per_period": int(steps),
         "max_periods": args.max_periods, "pre_max_periods": args.pre_max_periods,
         "fixed_periods": args.fixed_periods, "outlet_mode": args.outlet_mode,
+        # recorded only when on, so that searches written before it existed resume
+        **({"anderson": depth} if (depth := anderson_depth(args, conv)) else {}),
     }  # fmt: skip
 
 
@@ -261,7 +266,9 @@ def run(args: argparse.Namespace) -> int:
         plan = bpa.make_plan(cm, outlet_mode=args.outlet_mode)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    conv_settings = SolverSettings(steps_per_period=steps, max_periods=args.pre_max_periods)
+    depth = anderson_depth(args, conv)
+    conv_settings = SolverSettings(steps_per_period=steps, max_periods=args.pre_max_periods,
+                                   anderson=depth)
     prog.line(f"setup: the untreated case {args.scenario} to its periodic state (at most "
               f"{args.pre_max_periods} periods) …")
     try:
@@ -285,7 +292,8 @@ def run(args: argparse.Namespace) -> int:
     if args.fixed_periods is not None:
         settings = SolverSettings(steps_per_period=steps, fixed_periods=args.fixed_periods)
     else:
-        settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods)
+        settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
+                                  anderson=depth)
     fn = bpa.make_batch_metrics(plan, settings, initial=pre.final_state, perfusion=perfusion)
     t_setup = time.perf_counter() - t_start
     out = claim_resumable_dir(target, NAME, ENTRIES)

@@ -30,7 +30,14 @@ import time
 
 import numpy as np
 
-from ._common import CommandError, positive_int, print_json, write_json
+from ._common import (
+    CommandError,
+    add_anderson_argument,
+    anderson_depth,
+    positive_int,
+    print_json,
+    write_json,
+)
 from ._output import add_out_argument, atomic_output_dir, check_out_args
 from ._progress import Progress, add_quiet_argument
 from .sensitivity import add_model_arguments, build_models
@@ -84,6 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_out_argument(p, help="write selection.json, trajectory.csv, candidates.csv, "
                      "selection.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_anderson_argument(p)
     add_quiet_argument(p)
 
 
@@ -149,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
     prog.stage("setup", f"setup: case {args.scenario}, the treatment plan and the untreated "
                "metrics …")
     cm, _, settings, info = build_models(args, baseline=False)
+    # the untreated periodic state (the warm start of every evaluation) by the loop
+    settings = settings.replace(anderson=anderson_depth(args, info["convention"]))
     n = len(cm.case.lesions)
     if not 0 < args.k < n:
         raise CommandError(f"--k must satisfy 0 < k < {n} (the number of lesions), got {args.k}")

@@ -11,7 +11,15 @@ import numpy as np
 
 from ..conventions import CONVENTIONS
 from ..units import PERIOD
-from ._common import CommandError, positive_float, positive_int, print_json, write_json
+from ._common import (
+    CommandError,
+    add_anderson_argument,
+    anderson_depth,
+    positive_float,
+    positive_int,
+    print_json,
+    write_json,
+)
 from ._output import add_out_argument, atomic_output_dir, check_out_args
 from ._progress import Progress, add_quiet_argument
 from ._rundir import (
@@ -63,6 +71,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_out_argument(p, help="write summary.json, waveforms.npz, terminals.csv, "
                      "pressure_flow.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_anderson_argument(p)
     add_quiet_argument(p)
     add_analysis_arguments(p)
 
@@ -227,7 +236,8 @@ def run(args: argparse.Namespace) -> int:
     # With --quiet no progress callback goes into the program: a program with a host
     # callback is never stored in the persistent compilation cache.
     settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
-                              progress=None if args.quiet else progress)
+                              progress=None if args.quiet else progress,
+                              anderson=anderson_depth(args, model.convention.name))
     fn = jax.jit(lambda m: simulate(m, settings=settings))
     t0 = time.perf_counter()
     compiled = fn.lower(model).compile()

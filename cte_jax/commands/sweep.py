@@ -17,7 +17,15 @@ import time
 import numpy as np
 
 from ..conventions import CONVENTIONS
-from ._common import CommandError, positive_float, positive_int, print_json, write_json
+from ._common import (
+    CommandError,
+    add_anderson_argument,
+    anderson_depth,
+    positive_float,
+    positive_int,
+    print_json,
+    write_json,
+)
 from ._output import add_out_argument, atomic_output_dir, check_out_args
 from ._progress import Progress, add_quiet_argument
 
@@ -73,6 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-periods", type=positive_int, default=20, help="cap of the convergence loop")
     add_out_argument(p, help="write sweep_ring.csv, sweep_web.csv, summary.json, sweep.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    add_anderson_argument(p)
     add_quiet_argument(p)
 
 
@@ -123,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--k-perm values must be positive, got {args.k_perm}")
     base, lesions, inflow, conv = _base(args)
     steps = _steps(args, inflow.period, "sweep")
-    settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods)
+    settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
+                              anderson=anderson_depth(args, conv))
     summary: dict = {"scenario": args.scenario, "convention": conv, "outlet": args.outlet,
                      "steps_per_period": steps, "sweeps": {}}
     results = {}
