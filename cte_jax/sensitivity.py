@@ -78,7 +78,7 @@ from .analysis.perfusion import (
 from .analysis.wia import reflection_index
 from .case_model import CaseModel, lesion_vessels, mpa_mean_mmhg, with_lesion_values
 from .model import Model, tree_outlet
-from .solver import Solution, SolverSettings, Status, simulate
+from .solver import Solution, SolverSettings, SolverState, Status, simulate
 from .units import MMHG
 
 GROUPS: tuple[str, ...] = ("severity", "k_perm", "k_la", "k_sa", "k3_sa", "z_trm", "radius")
@@ -572,11 +572,19 @@ class SensitivityProblem:
         parameters: The [`ParameterSet`][cte_jax.sensitivity.ParameterSet].
         settings: Solver settings; `fixed_periods` must be set (reverse mode).
         baseline: KL baseline, or None (no KL output).
+        initial: Warm start of every run: the periodic state of the model at θ⁰
+            (`simulate(...).final_state` of a convergence-loop run), so that the
+            `fixed_periods` periods continue from it instead of from rest. The
+            outputs are then periodic at θ⁰ after one period, and ∂y/∂θ is the
+            derivative of the N-period map from that state (θ-independent: not
+            differentiated), whose truncation of the periodic-state derivative
+            decays with N like the loop's transient (`periodic_gap` measures it).
     """
 
     parameters: ParameterSet
     settings: SolverSettings
     baseline: KLBaseline | None = None
+    initial: SolverState | None = None
 
     def __post_init__(self):
         if self.settings.fixed_periods is None:
@@ -590,7 +598,7 @@ class SensitivityProblem:
     def run(self, theta: Float[ArrayLike, " p"]) -> tuple[Array, Solution]:
         """(outputs, solution) at θ (traceable)."""
         m = self.parameters.to_model(theta)
-        sol = simulate(m, settings=self.settings)
+        sol = simulate(m, settings=self.settings, initial=self.initial)
         return model_outputs(m, sol, self.baseline), sol
 
     def outputs(self, theta: Float[ArrayLike, " p"]) -> Float[Array, " n"]:

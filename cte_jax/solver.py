@@ -1325,10 +1325,10 @@ def simulate(
         depth = settings.anderson
         vec0, unravel = jax.flatten_util.ravel_pytree((_mixed_fields(st0), prev0))
 
-        def mix(st_in, prev, st, pin, k, hist, plain):
-            """Anderson step: (next state, its reference inlet pressure, history)."""
+        def mix(x, st, pin, k, hist, plain):
+            """Anderson step: (next state, its reference inlet pressure, history); `x`
+            is the flattened state the period started from."""
             g_hist, f_hist, n_hist = hist
-            x = jax.flatten_util.ravel_pytree((_mixed_fields(st_in), prev))[0]
             g = jax.flatten_util.ravel_pytree((_mixed_fields(st), pin))[0]
             use = k >= k_first  # the reference `prev` is a real period from here on
             g_hist = jnp.where(use, jnp.concatenate([g_hist[1:], g[None]]), g_hist)
@@ -1346,6 +1346,9 @@ def simulate(
 
         def body(carry):
             st_in, prev, _, k, _sse, _fin, triggered, conv, hist = carry
+            # flattened before the period, so that the period's buffers can be
+            # updated in place (nothing of `st_in` is live after it)
+            x = jax.flatten_util.ravel_pytree((_mixed_fields(st_in), prev))[0] if depth else None
             st, rec = period_fn(st_in)
             pin = inlet_p(rec)
             k = k + 1
@@ -1358,7 +1361,7 @@ def simulate(
             conv = jnp.where(triggered, conv, hit)
             ref = pin
             if depth:  # the period after the test passes runs from the plain map
-                st, ref, hist = mix(st_in, prev, st, pin, k, hist, new_trig)
+                st, ref, hist = mix(x, st, pin, k, hist, new_trig)
             return (st, ref, rec, k, sse, finished, new_trig, conv, hist)
 
         n_hist_rows = depth + 1 if depth else 1

@@ -114,6 +114,48 @@ def test_sensitivity_command_writes_tables_and_figure(small_case, tmp_path):
 
 
 @pytest.mark.slow
+def test_sensitivity_from_the_periodic_state_matches_differences_of_converged_runs(
+        small_case, tmp_path):
+    """The default: two differentiated periods from the nominal periodic state. Its
+    derivative is that of the periodic state: central differences of runs converged
+    to 1e-10 mmHg² (measured: within 5e-4 relative for every output)."""
+    from cte_jax.sensitivity import case_parameters, model_outputs
+    from cte_jax.solver import simulate
+
+    out = tmp_path / "sens"
+    rc = _main(sens_cmd, ["--scenario", "d", "--params", "severity,k_perm", "--no-kl",
+                          "--out", str(out)] + DT)
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["start"] == "periodic" and summary["fixed_periods"] == 2
+    assert "moves with severity" in summary["ring_length"]
+    rows = list(csv.DictReader((out / "sensitivity.csv").open()))
+    jac = {(r["output"], r["parameter"]): float(r["derivative"]) for r in rows}
+
+    args = sens_cmd.argparse.Namespace(scenario="d", network=None, inflow=None, lesions=None,
+                                       convention=None, dt=0.85 / 8192, periods=None,
+                                       samples=32, start="periodic")
+    cm, _, settings, info = sens_cmd.build_models(args, baseline=False)
+    ps = case_parameters(cm, ("severity", "k_perm"), steps_per_period=info["steps_per_period"])
+    tight = settings.replace(fixed_periods=None, tol_mmhg2=1e-10, max_periods=60, anderson=2)
+    start = simulate(cm.model, settings=settings.replace(fixed_periods=None, anderson=2))
+
+    @jax.jit
+    def converged(th):
+        m = ps.to_model(th)
+        return model_outputs(m, simulate(m, settings=tight, initial=start.final_state), None)
+
+    th0 = jnp.asarray(ps.theta0)
+    names = list(summary["outputs"])
+    for j in (ps.names.index("severity[0]"), ps.names.index("k_perm[2]")):
+        h = 1e-4 * abs(float(th0[j]))
+        e = jnp.zeros_like(th0).at[j].set(h)
+        fd = (np.asarray(converged(th0 + e)) - np.asarray(converged(th0 - e))) / (2 * h)
+        got = np.array([jac[(o, ps.names[j])] for o in names])
+        np.testing.assert_allclose(got, fd, rtol=5e-3, atol=5e-3 * np.max(np.abs(fd)))
+
+
+@pytest.mark.slow
 def test_select_finds_the_exhaustive_optimum_and_gradients_are_finite(small_case, tmp_path):
     out = tmp_path / "sel"
     rc = _main(select_cmd, ["--scenario", "d", "--k", "2", "--method", "gradient", "--periods",
@@ -179,7 +221,9 @@ def test_infer_recovers_known_parameters_within_uncertainty(small_case, tmp_path
     tfile.write_text(json.dumps({"targets": targets, "parameters": {
         "z_trm[other]": {"initial": start[1], "lower": 1e7, "upper": 1e12}}}))
     out = tmp_path / "fit"
-    rc = _main(infer_cmd, ["--scenario", "d", "--periods", "2", "--targets", str(tfile),
+    # the synthetic targets come from two periods from rest: fit the same model
+    rc = _main(infer_cmd, ["--scenario", "d", "--periods", "2", "--start", "rest",
+                           "--targets", str(tfile),
                            "--params", ",".join(names), "--known-sigma", "--out", str(out)] + DT)
     assert rc == 0
     rows = list(csv.DictReader((out / "fit.csv").open()))

@@ -48,7 +48,7 @@ import numpy as np
 from ._common import CommandError, positive_int, print_json, write_json
 from ._output import add_out_argument, atomic_output_dir, check_out_args
 from ._progress import Progress, add_quiet_argument
-from .sensitivity import add_model_arguments, build_models
+from .sensitivity import add_model_arguments, build_models, periodic_start
 
 NAME = "infer"
 HELP = "fit parameters (e.g. Z_trm and k3 per region, lesion severities) to measurements"
@@ -182,7 +182,8 @@ def run(args: argparse.Namespace) -> int:
         ps = case_parameters(cm, sorted(groups), steps_per_period=info["steps_per_period"])
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    prob = SensitivityProblem(ps, settings)
+    prob = SensitivityProblem(ps, settings, initial=periodic_start(args, cm, settings, info,
+                                                                   prog))
     idx = select_parameters(ps, args.params)
     names = [ps.names[i] for i in idx]
     unknown = [k for k in popts if k not in names]

@@ -173,7 +173,8 @@ def run(args: argparse.Namespace) -> int:
 
         perfusion, _ = normotensive_baseline(cm, default_lung_points())
     try:
-        oargs, m0 = objective_args(plan, settings, args.objective, perfusion=perfusion)
+        oargs, m0 = objective_args(plan, settings, args.objective, perfusion=perfusion,
+                                   warm_start=args.start == "periodic")
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     t_setup = time.perf_counter() - t0

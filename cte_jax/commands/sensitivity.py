@@ -20,7 +20,14 @@ import time
 import numpy as np
 
 from ..conventions import CONVENTIONS
-from ._common import CommandError, positive_float, positive_int, print_json, write_json
+from ._common import (
+    CommandError,
+    anderson_depth,
+    positive_float,
+    positive_int,
+    print_json,
+    write_json,
+)
 from ._output import add_out_argument, atomic_output_dir, check_out_args
 from ._progress import Progress, add_quiet_argument
 
@@ -56,9 +63,12 @@ def add_model_arguments(p: argparse.ArgumentParser, *, scenario_default: str = "
                    "directory, consistent otherwise)")
     p.add_argument("--dt", type=positive_float, default=None,
                    help="time step (s); default T/16384 (the reference)")
-    p.add_argument("--periods", type=positive_int, default=6,
-                   help="fixed number of simulated periods (reverse-mode differentiable; "
-                   "default 6)")
+    p.add_argument("--start", choices=("periodic", "rest"), default="periodic",
+                   help="what the differentiated periods start from: the periodic state "
+                   "of the nominal model (default; one convergence-loop run first) or rest")
+    p.add_argument("--periods", type=positive_int, default=None,
+                   help="fixed number of simulated, differentiated periods (default "
+                   f"{WARM_PERIODS} from the periodic state, {COLD_PERIODS} from rest)")
     p.add_argument("--samples", type=positive_int, default=256,
                    help="output samples per period (default 256)")
 
@@ -80,13 +90,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_quiet_argument(p)
 
 
+WARM_PERIODS = 2
+"""Default `--periods` from the periodic state (measured: the derivative within 5e-4
+of central differences of converged runs, tests/test_science_cli.py)."""
+COLD_PERIODS = 6
+"""Default `--periods` from rest."""
+
+
+def periods_of(args) -> int:
+    """`--periods`, or its default for `--start`."""
+    if args.periods is not None:
+        return int(args.periods)
+    return WARM_PERIODS if getattr(args, "start", "rest") == "periodic" else COLD_PERIODS
+
+
 def settings_from(args, inflow):
     """(steps per period, SolverSettings) from --dt, --periods, --samples."""
     from ..solver import SolverSettings
     from .simulate import _steps
 
-    if args.periods < 1:
-        raise CommandError(f"--periods must be ≥ 1, got {args.periods}")
+    periods = periods_of(args)
+    if periods < 1:
+        raise CommandError(f"--periods must be ≥ 1, got {periods}")
     steps = _steps(args, inflow.period)
     samples = int(args.samples)
     if samples < 1 or steps % samples:
@@ -94,7 +119,7 @@ def settings_from(args, inflow):
     block = next(b for b in (32, 16, 8, 4, 2, 1) if samples % b == 0)
     try:
         settings = SolverSettings(steps_per_period=steps, samples_per_period=samples,
-                                  block_samples=block, fixed_periods=int(args.periods))
+                                  block_samples=block, fixed_periods=periods)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     return steps, settings
@@ -119,7 +144,9 @@ def build_models(args, *, baseline: bool):
     if baseline:
         normo = scenario("normotensive", base, (), inflow=inflow, steps_per_period=steps,
                          convention=conv, outlet_kind="fast")
-        sol = simulate(normo.model, settings=settings)
+        # its own periodic state (the convergence loop), whatever --periods says
+        loop = settings.replace(fixed_periods=None, anderson=anderson_depth(args, conv))
+        sol = simulate(normo.model, settings=loop)
         if int(sol.status) != Status.OK:
             raise CommandError(f"the normotensive baseline run failed: "
                                f"{Status(int(sol.status)).name}")
@@ -137,6 +164,28 @@ def build_models(args, *, baseline: bool):
     return cm, bl, settings, info
 
 
+def periodic_start(args, cm, settings, info, prog):
+    """The nominal model's periodic state (a convergence-loop run), the warm start of
+    every differentiated run with `--start periodic`; None with `--start rest`."""
+    import jax
+
+    from ..solver import Status, simulate
+
+    info["start"] = args.start
+    if args.start != "periodic":
+        return None
+    prog.line("setup: the nominal model to its periodic state (the start of every "
+              "differentiated run) …")
+    loop = settings.replace(fixed_periods=None, anderson=anderson_depth(args, info["convention"]))
+    pre = jax.jit(lambda m: simulate(m, settings=loop))(cm.model)
+    if int(pre.status) != Status.OK:
+        raise CommandError(f"the nominal case {args.scenario} failed (status "
+                           f"{Status(int(pre.status)).name}); try a smaller --dt")
+    info["start_periods"] = int(pre.periods)
+    info["start_converged"] = bool(pre.converged)
+    return pre.final_state
+
+
 def run(args: argparse.Namespace) -> int:
     """Execute the command."""
     check_out_args(args)
@@ -148,7 +197,8 @@ def run(args: argparse.Namespace) -> int:
                f"({', '.join(args.params)}) …")
     cm, bl, settings, info = build_models(args, baseline=not args.no_kl)
     ps = case_parameters(cm, args.params, steps_per_period=info["steps_per_period"])
-    prob = SensitivityProblem(ps, settings, bl)
+    prob = SensitivityProblem(ps, settings, bl, initial=periodic_start(args, cm, settings,
+                                                                       info, prog))
     t_build = time.perf_counter() - t0
     prog.stage("jacobian", f"jacobian: {ps.size} parameters, {args.mode} mode over "
                f"{settings.fixed_periods} periods (one compilation, then one run) …")
@@ -162,8 +212,13 @@ def run(args: argparse.Namespace) -> int:
         "parameter_groups": list(args.params), "n_parameters": ps.size,
         "outputs": list(res.output_names), "values": dict(zip(res.output_names, res.values)),
         "mode": res.mode, "method": "exact derivative of the fixed-period discrete map "
-        f"({'jax.jacrev, checkpointed reverse mode' if res.mode == 'rev' else 'jax.jacfwd'}; "
+        f"({settings.fixed_periods} periods from "
+        f"{'the nominal periodic state' if args.start == 'periodic' else 'rest'}; "
+        f"{'jax.jacrev, checkpointed reverse mode' if res.mode == 'rev' else 'jax.jacfwd'}; "
         f"Newton solves: {settings.newton_gradient} derivative)",
+        "ring_length": "moves with severity by the convention's rule (L_s = 0.25·s·L), "
+        "also for rings whose length the lesion file gives (d/d severity includes "
+        "the change of L_s)",
         "status": res.status, "last_sse_mmhg2": res.last_sse_mmhg2,
         "build_time_s": t_build, "jacobian_time_s": res.wall_time_s, "lesions": lesion_info,
     })  # fmt: skip
