@@ -74,6 +74,7 @@ def test_same_periodic_state_in_fewer_periods(model, mixed):
     assert float(more.stats.last_sse_mmhg2) < 1e-3
 
 
+@pytest.mark.slow  # > 20 s on 2 cores; CI's slow command runs it (README, Tests)
 def test_vmapped_members_mix_independently(model, mixed):
     """Member 0 (the model's own severity) of a batch with a milder second member is
     the single run: each member keeps its own history and stops at its own period
