@@ -36,6 +36,17 @@ def test_convergence_reports_change_against_tolerance_not_a_fraction_of_the_cap(
     assert "%" not in buf.getvalue()  # never "3/21, 14 %"
 
 
+def test_the_period_after_the_cap_is_named_as_the_reported_one():
+    buf = io.StringIO()
+    p = Progress("simulate", stream=buf, tty=False)
+    cb = p.convergence(cap=1, tol=1e-3)
+    cb(1, float("inf"))
+    cb(2, 5.0)  # the solver runs and reports one period past the cap
+    lines = buf.getvalue().splitlines()
+    assert "period 1 (cap 1)" in lines[0]
+    assert "period 2 (the reported period after the cap of 1)" in lines[1], lines[1]
+
+
 def test_counter_throttles_lines_and_always_reports_the_end():
     buf = io.StringIO()
     p = Progress("bpa", stream=buf, tty=False, min_interval=3600.0)

@@ -11,6 +11,7 @@ Host-side only; callbacks from the solver arrive through `jax.debug.callback`.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from typing import Any, TextIO
@@ -120,7 +121,10 @@ class Progress:
             else:
                 below = "below" if change < tol else "above"
                 how = f"change {change:.2e} {unit}, {below} the tolerance {tol:.1e}"
-            text = f"period {k} (cap {cap}): {how}{per}"
+            # the solver runs one more period after the loop ends (converged or capped)
+            # and reports that one, so k can exceed the cap by one
+            where = f"cap {cap}" if k <= cap else f"the reported period after the cap of {cap}"
+            text = f"period {k} ({where}): {how}{per}"
             if self.tty:
                 if state["bar"] is None:
                     from tqdm import tqdm
@@ -141,7 +145,9 @@ class Progress:
         """A callback `f(done, note="")` for counted work (chunks, treatments, steps):
         `done` of `total` finished so far (work resumed from disk included); the ETA
         comes from the rate of this call's work."""
-        state: dict[str, Any] = {"start": None, "t0": time.perf_counter(), "last": 0.0,
+        # "last" starts at -inf: perf_counter's origin is arbitrary (boot on Linux), so 0
+        # would silence the first lines for min_interval on a freshly started machine
+        state: dict[str, Any] = {"start": None, "t0": time.perf_counter(), "last": -math.inf,
                                  "bar": None}
 
         def callback(done: int, note: str = "") -> None:
