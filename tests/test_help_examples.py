@@ -20,20 +20,20 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import SHARED
 
 from cte_jax.cli import COMMANDS, _load
-
-from .conftest import SHARED
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = str(0.85 / 8192)  # both networks' period is 0.85 s (T/8192, twice the reference step)
 SMALL: dict[str, list[str]] = {
     "simulate": ["--max-periods", "1", "--dt", DT],
     "sweep": ["--severities", "0.5", "--k-perm", "0.1", "--max-periods", "1", "--dt", DT],
-    "bpa": ["--combos", "combos.csv", "--dt", DT],
-    "sensitivity": ["--periods", "1", "--dt", DT, "--samples", "32", "--mode", "fwd"],
-    "select": ["--periods", "1", "--dt", DT, "--samples", "32", "--max-evaluations", "3"],
-    "infer": ["--periods", "1", "--dt", DT, "--samples", "32", "--max-steps", "1"],
+    # case d: its stiff lesion vessels need the default step (T/8192 crosses CFL 1)
+    "bpa": ["--combos", "combos.csv", "--periods", "1"],
+    "sensitivity": ["--periods", "1", "--samples", "32", "--mode", "fwd"],
+    "select": ["--periods", "1", "--samples", "32", "--max-evaluations", "3"],
+    "infer": ["--periods", "1", "--samples", "32", "--max-steps", "1"],
     "network": [],
     "tree": [],
     "export": [],
@@ -59,7 +59,7 @@ pytestmark = pytest.mark.slow
 def _argv(name: str) -> list[str]:
     argv = shlex.split(_load(name).EXAMPLE)
     assert argv[:2] == ["cte-jax", name]
-    out = []
+    out = [name]
     for a in argv[2:]:
         if a.startswith("../shared/"):
             a = str(SHARED / a[len("../shared/"):])
