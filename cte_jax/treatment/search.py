@@ -470,6 +470,8 @@ def run_search(
     settings: Mapping[str, Any] | None = None,
     on_chunk: Callable[..., None] | None = None,
     executor: ChunkExecutor | None = None,
+    index_column: str = "treatment",
+    progress_label: str = "BPA search",
 ) -> SearchResult:
     """Evaluate `metric_fn` on every treatment, in resumable chunks, over all devices.
 
@@ -510,10 +512,14 @@ def run_search(
             `n_devices`. Chunk files and the CSV are still written here. A chunk the
             executor reports failed gets status `TASK_FAILED` in every row and is
             listed in `stats["chunks_failed"]`.
+        index_column: Name of the CSV's first column, the row index (`"treatment"`
+            for a BPA search; e.g. `"sample"` for the rows of a sampling design,
+            [`cte_jax.gsa`][cte_jax.gsa]).
+        progress_label: Label of the tqdm progress bar.
 
     Returns:
         A [`SearchResult`][cte_jax.treatment.search.SearchResult]. The CSV has the
-        columns `treatment` (row index), the lesion (or weight) columns, `ok` (1/0),
+        columns `treatment` (row index; `index_column`), the lesion (or weight) columns, `ok` (1/0),
         `status`, then every other output in name order; an output `[C, m]` becomes
         `name_0 … name_{m−1}` (0-based, e.g. `ffr_j` for lesion j).
 
@@ -522,6 +528,8 @@ def run_search(
             axis, or an `out_dir` that holds a different search while `resume` is true.
         Exception: whatever `metric_fn` raises; chunks finished before are kept.
     """
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", index_column):
+        raise SearchError(f"index_column {index_column!r} must be an identifier")
     w = np.asarray(weights, dtype=np.float64)
     if w.ndim != 2 or w.shape[0] == 0 or w.shape[1] == 0:
         raise SearchError(f"weights must be a non-empty 2-D array [C, n], got shape {w.shape}")
@@ -585,7 +593,8 @@ def run_search(
             t0 = time.perf_counter()
             program.compile()
             compile_s = time.perf_counter() - t0
-        bar = _progress_bar(progress and writer and on_chunk is None, n_rows, done_rows)
+        bar = _progress_bar(progress and writer and on_chunk is None, n_rows, done_rows,
+                            progress_label, index_column)
         if on_chunk is not None and writer:
             on_chunk(done_rows)
         if program is not None:
@@ -649,7 +658,8 @@ def run_search(
     if out_path is not None:
         csv_path = out_path / results_name
         if writer:
-            atomic_write_bytes(csv_path, _results_csv(w, treatments, metrics, status, ok).encode())
+            atomic_write_bytes(csv_path, _results_csv(w, treatments, metrics, status, ok,
+                                                      index_column).encode())
     stats = {
         "n_devices": n_dev,
         "chunk_size": size,
@@ -668,14 +678,16 @@ def run_search(
     return SearchResult(w, treatments, metrics, status, ok, csv_path, stats)
 
 
-def _progress_bar(enabled: bool, total: int, initial: int) -> Any:
+def _progress_bar(
+    enabled: bool, total: int, initial: int, label: str = "BPA search", unit: str = "treatment"
+) -> Any:
     if not enabled:
         return None
     from tqdm.auto import tqdm
 
     # disable=None: shown only when stderr is a terminal
     return tqdm(
-        total=total, initial=initial, unit=" treatments", desc="BPA search", disable=None,
+        total=total, initial=initial, unit=f" {unit}s", desc=label, disable=None,
         file=sys.stderr, dynamic_ncols=True,
     )  # fmt: skip
 
@@ -700,9 +712,10 @@ def _results_csv(
     metrics: dict[str, np.ndarray],
     status: np.ndarray,
     ok: np.ndarray,
+    index_column: str = "treatment",
 ) -> str:
     n_rows = w.shape[0]
-    header = ["treatment"]
+    header = [index_column]
     blocks: list[np.ndarray] = []
     if treatments is not None:
         header += combo_header(treatments.shape[1])
@@ -722,18 +735,21 @@ def _results_csv(
     return "\n".join(lines) + "\n"
 
 
-def read_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+def read_results_csv(
+    path: str | os.PathLike, index_column: str = "treatment"
+) -> dict[str, np.ndarray]:
     """Read a results CSV written by [`run_search`][cte_jax.treatment.search.run_search].
 
     Arguments:
         path: The CSV file.
+        index_column: Name of its row-index column (`run_search`'s `index_column`).
 
     Returns:
-        `column name -> [C]` array: `treatment`, `lesion_*`, `ok` and `status` as int64
+        `column name -> [C]` array: `treatment` (`index_column`), `lesion_*`, `ok` and `status` as int64
         (`ok` as bool), every other column as float64 (NaN for failed members).
 
     Raises:
-        SearchError: for a missing file, a missing `treatment`/`ok`/`status` column, a
+        SearchError: for a missing file, a missing index/`ok`/`status` column, a
             row of the wrong width or a non-numeric entry (naming the line).
     """
     p = Path(path)
@@ -744,7 +760,7 @@ def read_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if not lines:
         raise SearchError(f"{p}: empty results file")
     header = lines[0].split(",")
-    for col in ("treatment", "ok", STATUS_KEY):
+    for col in (index_column, "ok", STATUS_KEY):
         if col not in header:
             raise SearchError(f"{p}:1: missing column {col!r}")
     values = np.empty((len(lines) - 1, len(header)), dtype=np.float64)
@@ -758,7 +774,7 @@ def read_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
             raise SearchError(f"{p}:{i + 2}: non-numeric entry") from None
     out: dict[str, np.ndarray] = {}
     for j, col in enumerate(header):
-        if col in ("treatment", STATUS_KEY) or col.startswith("lesion_"):
+        if col in (index_column, STATUS_KEY) or col.startswith("lesion_"):
             out[col] = values[:, j].astype(np.int64)
         elif col == "ok":
             out[col] = values[:, j] != 0
