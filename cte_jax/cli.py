@@ -25,8 +25,8 @@ from .commands import _interrupt, _output
 from .commands._common import CommandError
 
 COMMANDS = (
-    "simulate", "sweep", "bpa", "sensitivity", "select", "infer", "network", "tree", "export",
-    "report",
+    "simulate", "sweep", "bpa", "sensitivity", "gsa", "select", "infer", "network", "tree",
+    "export", "report",
 )
 """Sub-command modules under `cte_jax.commands`, in the order `--help` lists them."""
 

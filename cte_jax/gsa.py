@@ -60,7 +60,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .sensitivity import SensitivityProblem, default_bounds
+from .sensitivity import SensitivityProblem, default_bounds, model_outputs
+from .solver import SolverSettings, simulate
 
 __all__ = [
     "DISTRIBUTIONS",
@@ -301,25 +302,32 @@ def model_output_columns(
 
 
 def gsa_metric_fn(
-    problem: SensitivityProblem, design: SobolDesign, index: Sequence[int]
+    problem: SensitivityProblem,
+    design: SobolDesign,
+    index: Sequence[int],
+    settings: SolverSettings | None = None,
 ) -> Callable[[Array], dict[str, Array]]:
     """The member-wise batch function of unit rows for [`run_search`][cte_jax.treatment.search.run_search].
 
     Row u [p] → θ = θ⁰ with the entries `index` set to `design.to_values(u)` → one
-    run of `problem` (its fixed periods from its warm start) → outputs. Module level
-    and built from data, so a Dask worker can rebuild it
+    run of the model at θ from `problem.initial` (the nominal periodic state, or
+    rest) → outputs ([`model_outputs`][cte_jax.sensitivity.model_outputs]). Module
+    level and built from data, so a Dask worker can rebuild it
     ([`Recipe`][cte_jax.treatment.cluster.Recipe]).
 
     Arguments:
         problem: θ → outputs (its `parameters.names[index]` are the design's names).
         design: The design.
         index: Positions in θ of the design's parameters, [p].
+        settings: Solver settings of each run instead of `problem.settings` (e.g. the
+            warm-started convergence loop, `fixed_periods=None, max_periods=M`: each
+            run to its own periodic state rather than `problem`'s fixed periods).
 
     Returns:
         `u[B, p] -> {mpap [B] (mmHg), r_mpa [B], kl [B] (nats, with a baseline),
         ffr [B, lesions] (when the model has lesions), status [B] (solver
-        [`Status`][cte_jax.Status]), last_sse_mmhg2 [B] (convergence between the
-        last two periods)}`.
+        [`Status`][cte_jax.Status]), last_sse_mmhg2 [B] (mmHg², change between the
+        last two periods), converged [B] (bool), periods [B]}`.
 
     Raises:
         GSAError: when `index` does not name the design's parameters.
@@ -336,9 +344,16 @@ def gsa_metric_fn(
 
     def member(u: Array) -> dict[str, Array]:
         theta = theta0.at[sel].set(design.to_values(u))
-        y, sol = problem.run(theta)
+        if settings is None:
+            y, sol = problem.run(theta)
+        else:
+            m = problem.parameters.to_model(theta)
+            sol = simulate(m, settings=settings, initial=problem.initial)
+            y = model_outputs(m, sol, problem.baseline)
         out = {"mpap": y[0], "r_mpa": y[1], "status": sol.status.astype(jnp.int32),
-               "last_sse_mmhg2": sol.stats.last_sse_mmhg2}  # fmt: skip
+               "last_sse_mmhg2": sol.stats.last_sse_mmhg2,
+               "converged": jnp.asarray(sol.converged, dtype=bool),
+               "periods": jnp.asarray(sol.periods, dtype=jnp.int32)}  # fmt: skip
         if has_kl:
             out["kl"] = y[2]
         if n_ffr:

@@ -128,8 +128,6 @@ def settings_from(args, inflow):
 def build_models(args, *, baseline: bool):
     """(case model, KL baseline or None, settings, description) from the arguments."""
     from ..case_model import scenario
-    from ..sensitivity import kl_baseline
-    from ..solver import Status, simulate
     from .sweep import _base
 
     base, lesions, inflow, conv = _base(args)
@@ -140,28 +138,40 @@ def build_models(args, *, baseline: bool):
             "samples_per_period": settings.samples_per_period,
             "fixed_periods": settings.fixed_periods, "n_lesions": len(lesions),
             "network": args.network or "built-in"}
-    bl = None
-    if baseline:
-        normo = scenario("normotensive", base, (), inflow=inflow, steps_per_period=steps,
-                         convention=conv, outlet_kind="fast")
-        # its own periodic state (the convergence loop), whatever --periods says
-        loop = settings.replace(fixed_periods=None, anderson=anderson_depth(args, conv))
-        sol = simulate(normo.model, settings=loop)
-        if int(sol.status) != Status.OK:
-            raise CommandError(f"the normotensive baseline run failed: "
-                               f"{Status(int(sol.status)).name}")
-        tissue = ends = None
-        if base.distal is not None and args.network is None:
-            from ..analysis.perfusion import terminal_end_points
-            from ..default_case import default_lung_points
-
-            tissue, ends = default_lung_points(), terminal_end_points(base)
-            info["kl_tissue"] = "built-in lung points (20000), nearest terminal"
-        else:
-            info["kl_tissue"] = "none: every terminal one region of equal weight"
-        bl = kl_baseline(normo.model, sol, tissue_points=tissue, terminal_points=ends)
-        info["kl_baseline"] = "normotensive scenario of the same network"
+    bl = kl_baseline_run(args, settings, info) if baseline else None
     return cm, bl, settings, info
+
+
+def kl_baseline_run(args, settings, info):
+    """The KL baseline: the normotensive scenario of the same network run to its own
+    periodic state (the convergence loop, whatever `--periods` says); notes in `info`."""
+    from ..case_model import scenario
+    from ..sensitivity import kl_baseline
+    from ..solver import Status, simulate
+    from .sweep import _base
+
+    base, _, inflow, conv = _base(args)
+    steps = info["steps_per_period"]
+    normo = scenario("normotensive", base, (), inflow=inflow, steps_per_period=steps,
+                     convention=conv, outlet_kind="fast")
+    # its own periodic state (the convergence loop), whatever --periods says
+    loop = settings.replace(fixed_periods=None, anderson=anderson_depth(args, conv))
+    sol = simulate(normo.model, settings=loop)
+    if int(sol.status) != Status.OK:
+        raise CommandError(f"the normotensive baseline run failed: "
+                           f"{Status(int(sol.status)).name}")
+    tissue = ends = None
+    if base.distal is not None and args.network is None:
+        from ..analysis.perfusion import terminal_end_points
+        from ..default_case import default_lung_points
+
+        tissue, ends = default_lung_points(), terminal_end_points(base)
+        info["kl_tissue"] = "built-in lung points (20000), nearest terminal"
+    else:
+        info["kl_tissue"] = "none: every terminal one region of equal weight"
+    bl = kl_baseline(normo.model, sol, tissue_points=tissue, terminal_points=ends)
+    info["kl_baseline"] = "normotensive scenario of the same network"
+    return bl
 
 
 def periodic_start(args, cm, settings, info, prog):
