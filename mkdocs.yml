@@ -50,6 +50,7 @@ nav:
   - Virtual BPA: bpa.md
   - Searches on a cluster: cluster.md
   - Selection and inference: select_infer.md
+  - Global sensitivity (Sobol): gsa.md
   - Conventions: conventions.md
   - Command line: cli.md
   - Output files: outputs.md

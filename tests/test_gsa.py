@@ -169,6 +169,30 @@ def test_an_interrupted_search_resumes_to_the_same_results(tmp_path):
         gsa.run_gsa(_ishigami_fn(d2), d2, chunk_size=48, out_dir=part)
 
 
+def ishigami_builder(design: gsa.SobolDesign):
+    """Builder of the Ishigami batch function (module level: Dask workers import it)."""
+    return _ishigami_fn(design)
+
+
+def test_dask_executor_gives_the_in_process_results(tmp_path):
+    pytest.importorskip("distributed")
+    from cte_jax.treatment.cluster import DaskChunks, Recipe, WorkerSetup, open_client
+
+    d = _ishigami_design(32, seed=6)
+    ref = gsa.run_gsa(_ishigami_fn(d), d, chunk_size=40, out_dir=tmp_path / "ref",
+                      devices=jax.devices()[:1])
+    with open_client("local:1") as client:
+        ex = DaskChunks(client, WorkerSetup(None))
+        ex.prepare(Recipe(ishigami_builder, (d,)))
+        res = gsa.run_gsa(_ishigami_fn(d), d, chunk_size=40, out_dir=tmp_path / "dask",
+                          executor=ex)
+    assert res.stats["executor"]["tasks"] == 4 and res.stats["chunks_failed"] == []
+    name = gsa.GSA_RESULTS_CSV
+    assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "ref" / name).read_bytes()
+    a, b = (gsa.sobol_indices(d, x.metrics, x.ok) for x in (ref, res))
+    assert np.array_equal(a.ST, b.ST) and np.array_equal(a.S1_conf, b.S1_conf)
+
+
 # ------------------------------------------------------------------ bad input
 
 
@@ -264,7 +288,10 @@ def test_command_on_the_small_case_writes_plausible_indices(tmp_path, monkeypatc
     assert st[("ffr[0]", "severity[0]")] > 0.5
     # ... and the root ring (lesion 0) dominates mPAP
     assert st[("mpap", "severity[0]")] > st[("mpap", "severity[1]")]
-    assert all(-0.2 < float(v["ST"]) < 1.3 for v in rows.values())
+    # N = 4 is noisy: the truth lies in [0, 1], so each interval must reach into it
+    for k in ("S1", "ST"):
+        assert all(float(v[k]) - float(v[k + "_conf"]) <= 1 and
+                   float(v[k]) + float(v[k + "_conf"]) >= 0 for v in rows.values()), k
     # the same command again resumes every chunk; other outputs of the same runs too
     first = (out / "gsa_results.csv").read_text()
     (out / "chunks" / "chunk_00000.npz").unlink()

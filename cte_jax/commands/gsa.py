@@ -504,9 +504,13 @@ def _run(args: argparse.Namespace, bounds: dict, executor) -> int:
         print(f"{design.n_runs} runs ({design.size} parameters, N = {design.n}), "
               f"{failed.size} failed; setup {t_setup:.1f} s, runs "
               f"{res.stats.get('run_s', 0.0):.1f} s; {summary['analysis']}")
-        if summary["n_not_converged"]:
+        if summary["n_not_converged"] and not args.periods:
             print(f"  warning: {summary['n_not_converged']} run(s) not converged within "
                   f"--max-periods {args.max_periods} (their outputs are of the last period)")
+        elif summary["n_not_converged"]:
+            print(f"  note: {summary['n_not_converged']} run(s) still change over the last of "
+                  f"the --periods {args.periods} periods by more than the solver tolerance "
+                  "(omit --periods for each run's own periodic state)")
         for i, o in enumerate(outputs[:4]):
             j = int(np.nanargmax(sob.ST[i])) if np.isfinite(sob.ST[i]).any() else 0
             print(f"  {o:<10} largest ST: {design.names[j]} {sob.ST[i, j]:.3f} ± "
