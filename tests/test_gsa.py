@@ -258,7 +258,7 @@ def test_command_argument_errors_before_any_work(tmp_path):
 # ------------------------------------------------------------------ end to end (slow)
 
 
-@pytest.mark.slow  # the small case d: setup ≈ 1 min, 16–24 runs ≈ 2 s each on 2 loaded cores
+@pytest.mark.slow  # the small case d: setup ≈ 1 min, 16 runs of ≤ 4 periods: ≈ 3 min on 2 loaded cores
 def test_command_on_the_small_case_writes_plausible_indices(tmp_path, monkeypatch):
     from test_lesion_solver import pulse_inflow, small_network
     from test_science_cli import SMALL_LESIONS
@@ -268,7 +268,7 @@ def test_command_on_the_small_case_writes_plausible_indices(tmp_path, monkeypatc
     monkeypatch.setattr(sweep, "_base", lambda args: (small_network(), SMALL_LESIONS,
                                                       pulse_inflow(), "consistent"))
     out = tmp_path / "gsa"
-    argv = ["--dt", str(0.85 / 8192), "--samples", "32", "--periods", "2",
+    argv = ["--dt", str(0.85 / 8192), "--samples", "32", "--max-periods", "4",
             "--params", "severity", "--bounds", "severity=0.3:0.9",
             "--outputs", "mpap,ffr", "--n", "4", "--chunk", "4", "--out", str(out), "--quiet"]
     assert gsa_cmd.run(_parser().parse_args(argv)) == 0
@@ -277,6 +277,10 @@ def test_command_on_the_small_case_writes_plausible_indices(tmp_path, monkeypatc
         assert (out / f).is_file(), f
     summary = json.loads((out / "gsa.json").read_text())
     assert summary["analysis"] == "ok" and summary["n_runs"] == 16 and summary["n_failed"] == 0
+    runs = list(csv.DictReader((out / "gsa_results.csv").open()))
+    periods = [int(float(r["periods"])) for r in runs]
+    assert len(runs) == 16 and all(1 <= k <= 5 for k in periods)  # the loop: cap + 1
+    assert summary["n_not_converged"] == sum(r["converged"] == "0" for r in runs)
     samples = list(csv.DictReader((out / "samples.csv").open()))
     th = np.array([[float(r["severity[0]"]), float(r["severity[1]"])] for r in samples])
     assert th.shape == (16, 2) and np.all((th >= 0.3) & (th <= 0.9))

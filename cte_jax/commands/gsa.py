@@ -471,9 +471,9 @@ def _run(args: argparse.Namespace, bounds: dict, executor) -> int:
         summary["conf_level"] = sob.conf_level
         summary["resamples"] = sob.num_resamples
         summary["constant_outputs"] = list(sob.constant)
-        summary["indices"] = {
-            o: {p: {"S1": float(sob.S1[i, j]), "S1_conf": float(sob.S1_conf[i, j]),
-                    "ST": float(sob.ST[i, j]), "ST_conf": float(sob.ST_conf[i, j])}
+        summary["indices"] = {  # null for a constant output (no variance to split)
+            o: {p: {k: _finite(getattr(sob, k)[i, j]) for k in ("S1", "S1_conf", "ST",
+                                                                  "ST_conf")}
                 for j, p in enumerate(design.names)}
             for i, o in enumerate(outputs)}  # fmt: skip
         _write(out / "sobol.csv", _sobol_csv(sob))
@@ -516,6 +516,11 @@ def _run(args: argparse.Namespace, bounds: dict, executor) -> int:
             print(f"  {o:<10} largest ST: {design.names[j]} {sob.ST[i, j]:.3f} ± "
                   f"{sob.ST_conf[i, j]:.3f} (S1 {sob.S1[i, j]:.3f} ± {sob.S1_conf[i, j]:.3f})")
     return 0
+
+
+def _finite(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
 
 
 def _status_name(code: int) -> str:
