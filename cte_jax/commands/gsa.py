@@ -21,8 +21,8 @@ indices are then not computed (exit status 1) unless `--drop-failed` (each base
 sample with a failed run is dropped: the indices are conditional on the model
 running, and the summary says so). Rerunning the same command continues an
 interrupted search (`--overwrite` starts over); a rerun that changes only the
-analysis (`--outputs` of the same runs, `--drop-failed`, `--resamples`, `--conf`)
-reuses every chunk.
+analysis (`--outputs` of the same runs, `kl` kept in or out; `--drop-failed`,
+`--resamples`, `--conf`) reuses every chunk.
 """
 
 from __future__ import annotations
