@@ -255,11 +255,7 @@ def test_command_argument_errors_before_any_work(tmp_path):
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
 
 
-# ------------------------------------------------------------------ end to end (slow)
-
-
-@pytest.mark.slow  # the small case d: setup ≈ 1 min, 16 runs of ≤ 4 periods: ≈ 3 min on 2 loaded cores
-def test_command_on_the_small_case_writes_plausible_indices(tmp_path, monkeypatch):
+def _small_case(monkeypatch):
     from test_lesion_solver import pulse_inflow, small_network
     from test_science_cli import SMALL_LESIONS
 
@@ -267,6 +263,72 @@ def test_command_on_the_small_case_writes_plausible_indices(tmp_path, monkeypatc
 
     monkeypatch.setattr(sweep, "_base", lambda args: (small_network(), SMALL_LESIONS,
                                                       pulse_inflow(), "consistent"))
+
+
+def test_command_reports_failed_runs_and_refuses_unless_dropped(tmp_path, monkeypatch):
+    """The command's failure path with a stand-in for the model runs (no simulation:
+    `--start rest`, no KL): runs with u_0 < 0.2 fail (status 4); mPAP = 10 + 5·s0 − 2·s1."""
+    _small_case(monkeypatch)
+
+    def fake_metric_fn(problem, design, index, settings=None):
+        del problem, index, settings
+
+        def member(u):
+            th = design.to_values(u)
+            return {"mpap": 10 + 5 * th[0] - 2 * th[1], "r_mpa": th[0] * th[1],
+                    "ffr": jnp.stack([1 - th[0], 1 - th[1]] + [0.9] * 3),
+                    "status": jnp.where(u[0] < 0.2, 4, 0).astype(jnp.int32),
+                    "last_sse_mmhg2": jnp.zeros(()), "converged": jnp.asarray(True),
+                    "periods": jnp.asarray(2, jnp.int32)}  # fmt: skip
+
+        return jax.vmap(member)
+
+    monkeypatch.setattr(gsa, "gsa_metric_fn", fake_metric_fn)
+    from cte_jax.commands import sensitivity as sens_cmd
+
+    built = {}  # the case is built once for both runs (the same arguments)
+    real = sens_cmd.build_models
+
+    def build_once(args, *, baseline):
+        if "case" not in built:
+            built["case"] = real(args, baseline=baseline)
+        cm, bl, settings, info = built["case"]
+        return cm, bl, settings, dict(info)
+
+    monkeypatch.setattr(sens_cmd, "build_models", build_once)
+    out = tmp_path / "g"
+    argv = ["--dt", str(0.85 / 1024), "--samples", "32", "--start", "rest", "--periods", "2",
+            "--params", "severity", "--outputs", "mpap,ffr[0]", "--n", "16", "--chunk", "8",
+            "--out", str(out), "--quiet"]  # fmt: skip
+    with pytest.raises(CommandError, match=r"runs failed \(rows .*--drop-failed"):
+        gsa_cmd.run(_parser().parse_args(argv))
+    summary = json.loads((out / "gsa.json").read_text())
+    runs = list(csv.DictReader((out / "gsa_results.csv").open()))
+    bad = [int(r["sample"]) for r in runs if r["ok"] == "0"]
+    assert bad and [f["sample"] for f in summary["failed"]] == bad
+    assert {f["status"] for f in summary["failed"]} == {"newton_residual"}
+    assert all(float(runs[i]["w_0"]) < 0.2 and runs[i]["mpap"] == "nan" for i in bad)
+    assert summary["analysis"].startswith("refused") and "indices" not in summary
+    assert not (out / "sobol.csv").exists() and not (out / "sobol.png").exists()
+    # the same runs, analysed without the failed base samples (no run is repeated)
+    assert gsa_cmd.run(_parser().parse_args(argv + ["--drop-failed"])) == 0
+    summary = json.loads((out / "gsa.json").read_text())
+    assert summary["search"]["chunks_computed"] == 0
+    n_drop = len({i // 4 for i in bad})  # block = p + 2 = 4 rows per base sample
+    assert summary["n_base_used"] == 16 - n_drop and "conditional" in summary["analysis"]
+    ind = summary["indices"]
+    # additive in the uniform severities: ST of s0 : s1 = 25 : 4; ffr[0] = 1 − s0 only
+    assert ind["mpap"]["severity[0]"]["ST"] > ind["mpap"]["severity[1]"]["ST"]
+    assert ind["ffr[0]"]["severity[1]"]["ST"] == 0.0
+    assert (out / "sobol.csv").is_file() and (out / "sobol.png").is_file()
+
+
+# ------------------------------------------------------------------ end to end (slow)
+
+
+@pytest.mark.slow  # the small case d: setup ≈ 1 min, 16 runs of ≤ 4 periods: ≈ 3 min on 2 loaded cores
+def test_command_on_the_small_case_writes_plausible_indices(tmp_path, monkeypatch):
+    _small_case(monkeypatch)
     out = tmp_path / "gsa"
     argv = ["--dt", str(0.85 / 8192), "--samples", "32", "--max-periods", "4",
             "--params", "severity", "--bounds", "severity=0.3:0.9",
