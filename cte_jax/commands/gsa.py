@@ -60,6 +60,8 @@ OUTPUT_KINDS = ("mpap", "r_mpa", "kl", "ffr")
 ENTRIES = ("chunks", "search.json", "gsa_results.csv", "samples.csv", "sobol.csv", "gsa.json",
            "sobol.png", ".jax-cache")
 """Everything `cte-jax gsa` may write into its `--out` directory (besides the marker)."""
+SMALL_N = 16
+"""Below this N the command warns: the estimates and their bootstrap are unreliable."""
 _ALIASES = {"k1_la": "k_la", "k2_la": "k_la", "k3_la": "k_la", "k1_sa": "k_sa",
             "k2_sa": "k_sa"}  # fmt: skip
 
@@ -130,7 +132,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n", type=positive_int, default=64,
                    help="base samples N, a power of 2: N(p + 2) runs (default 64)")
     p.add_argument("--bounds", metavar="NAME=LO:HI[:log],…", default=None,
-                   help="ranges of parameters or whole groups (cgs; :log for log-uniform), "
+                   help="ranges of parameters or whole groups (cgs; :log log-uniform, "
+                   ":uniform uniform, no suffix: the parameter's default distribution), "
                    "e.g. 'severity=0.3:0.9,z_trm[downstream]=5e3:5e4:log'; the rest: "
                    "severity uniform on (0, 0.99), others θ⁰/F … θ⁰·F (--range)")
     p.add_argument("--range", dest="factor", type=positive_float, default=1.5, metavar="F",
@@ -392,6 +395,10 @@ def _run(args: argparse.Namespace, bounds: dict, executor) -> int:
     planned = planned_manifest(design.unit_samples(), chunk_size=args.chunk,
                                n_devices=n_devices, settings=recorded)
     target = _check_resume(args, planned)
+    if design.n < SMALL_N:
+        print(f"cte-jax gsa: warning: N = {design.n} base samples are too few for stable "
+              f"indices or intervals (use N ≥ {SMALL_N}; the error decays like N^-1/2)",
+              file=sys.stderr)
     periods = (f"{args.periods} periods" if args.periods else
                f"at most {args.max_periods} periods (converged)")
     prog.line(f"setup: {design.size} parameters, N = {design.n}: {design.n_runs} runs of "
