@@ -34,6 +34,7 @@ SMALL: dict[str, list[str]] = {
     "sensitivity": ["--periods", "1", "--samples", "32", "--mode", "fwd"],
     "select": ["--periods", "1", "--samples", "32", "--max-evaluations", "3"],
     "infer": ["--periods", "1", "--samples", "32", "--max-steps", "1"],
+    "gsa": ["--n", "2", "--periods", "1"],
     "network": [],
     "tree": [],
     "export": [],
@@ -47,6 +48,7 @@ WRITES: dict[str, list[str]] = {
     "sensitivity": ["sens/sensitivity.csv"],
     "select": ["select/selection.json"],
     "infer": ["fit/fit.csv", "fit/fit.json"],
+    "gsa": ["gsa/sobol.csv", "gsa/gsa.json"],
     "network": [],
     "tree": [],
     "export": ["run.vtu", "run_vtk", "run_csv"],
@@ -94,7 +96,7 @@ def test_every_command_has_a_small_size():
 
 
 ORDER = ["network", "tree", "simulate", "export", "sweep", "report", "bpa", "sensitivity",
-         "select", "infer"]
+         "select", "infer", "gsa"]
 
 
 @pytest.mark.parametrize("name", ORDER)
@@ -104,8 +106,9 @@ def test_help_example_runs(name, scratch):
         r = _run(_argv("simulate"), scratch)  # run on its own (e.g. with -k export)
         assert r.returncode == 0, r.stderr[-2000:]
     if name == "report":
-        for sub, extra in (("normotensive", []), ("stiff", ["--scenario", "d"])):
-            r = _run(["simulate", "--out", f"runs/{sub}", *extra, *SMALL["simulate"]], scratch)
+        for sub, extra in (("normotensive", SMALL["simulate"]),  # built-in, T/8192
+                           ("stiff", ["--scenario", "d", "--max-periods", "1"])):
+            r = _run(["simulate", "--out", f"runs/{sub}", *extra], scratch)
             assert r.returncode == 0, r.stderr[-2000:]
     r = _run(_argv(name), scratch)
     assert r.returncode == 0, f"{shlex.join(_argv(name))}\n{r.stderr[-3000:]}"
