@@ -95,6 +95,85 @@ def positive_float(text: str) -> float:
     return value
 
 
+REFERENCE_STEPS = 16384
+"""The reference solver's steps per period (dt = T/16384), colebank2021's default."""
+
+
+def dt_value(text: str) -> float | str:
+    """argparse type of `--dt`: `auto` or a time step in seconds (> 0)."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    return positive_float(text)
+
+
+def add_dt_argument(p: argparse.ArgumentParser) -> None:
+    """Register `--dt SECONDS|auto` (the rule is in `resolve_steps`)."""
+    p.add_argument("--dt", type=dt_value, default=None, metavar="SECONDS|auto",
+                   help="time step in s, or 'auto': the largest T/n (n a multiple of 1024) "
+                   "whose Courant number stays ≤ 0.9 of the stability limit over the run "
+                   "(docs/solver.md); default auto for the consistent convention, T/16384 "
+                   "(the reference) for colebank2021")
+
+
+def resolve_steps(args: argparse.Namespace, period: float, convention: str, cheap_model,
+                  command: str) -> int:
+    """Steps per period from `--dt` (an explicit step is rounded to a multiple of 1024).
+
+    Arguments:
+        args: With `dt` (None, "auto" or seconds) and optionally `steps_override` (set
+            by a rerun after a CFL violation).
+        period: Inflow period T (s).
+        convention: Convention name: its default is auto for "consistent", T/16384 for
+            "colebank2021".
+        cheap_model: `() -> Model` with the run's network, Eh/r0 and grid (a
+            placeholder outlet is enough), called only for auto.
+        command: For the messages.
+    """
+    from ..timestep import courant_steps, rest_courant
+
+    override = getattr(args, "steps_override", None)
+    if override is not None:
+        return int(override)
+    dt = args.dt
+    if dt is None:
+        dt = "auto" if convention == "consistent" else None
+    if dt is None:
+        return REFERENCE_STEPS
+    if dt == "auto":
+        try:
+            model = cheap_model()
+            steps = courant_steps(model)
+        except ValueError as exc:
+            raise CommandError(f"--dt auto: {exc}") from None
+        args.dt_rule = "auto"
+        if not getattr(args, "quiet", False):
+            print(f"cte-jax {command}: dt auto = T/{steps} = {period / steps:.4e} s (Courant "
+                  f"number {rest_courant(model, steps):.2f} at rest; 0.9 of the limit "
+                  "expected over the run)", file=sys.stderr)
+        return steps
+    steps = int(round(period / dt))
+    if steps % 1024:
+        steps = max(1024, int(round(steps / 1024)) * 1024)
+        print(f"cte-jax {command}: dt rounded to T/{steps} = {period / steps:.4e} s "
+              "(a multiple of 1024 steps per period)", file=sys.stderr)
+    return steps
+
+
+def scenario_cfl_model(name: str, base, lesions, inflow, convention: str):
+    """`() -> Model` of a scenario with a placeholder outlet (for `resolve_steps`)."""
+
+    def build():
+        from ..case_model import case_model
+        from ..scenarios import build_case
+        from ..timestep import placeholder_outlet
+
+        case = build_case(base, name, tuple(lesions))
+        return case_model(case, inflow=inflow, convention=convention,
+                          outlet=placeholder_outlet(len(case.network.topology.terminals))).model
+
+    return build
+
+
 def deprecated(convert, old: str, new: str):
     """argparse type for an old spelling kept for one release: converts like `convert`
     and prints one deprecation line on stderr."""

@@ -44,11 +44,13 @@ from ..conventions import CONVENTIONS
 from ._common import (
     CommandError,
     add_anderson_argument,
+    add_dt_argument,
     anderson_depth,
     deprecated,
-    positive_float,
     positive_int,
     print_json,
+    resolve_steps,
+    scenario_cfl_model,
     to_jsonable,
 )
 from ._output import add_out_argument, check_out, claim_resumable_dir, read_marker, write_marker
@@ -81,8 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
                    help="split the CPU into N JAX devices and shard each chunk over them "
                    "(default 0: one per core; 1: a single device). Ignored on GPU/TPU")
-    p.add_argument("--dt", type=positive_float, default=None,
-                   help="time step (s); default T/16384 (the reference)")
+    add_dt_argument(p)
     p.add_argument("--max-periods", type=positive_int, default=10,
                    help="cap of each treatment's warm-started convergence loop (default 10)")
     p.add_argument("--pre-max-periods", type=positive_int, default=20,
@@ -272,7 +273,6 @@ def _run(args: argparse.Namespace, executor) -> int:
         run_search,
         write_ranking_csv,
     )
-    from .simulate import _steps
     from .sweep import _base
 
     if args.chunk is not None and args.chunk < 1:
@@ -298,7 +298,8 @@ def _run(args: argparse.Namespace, executor) -> int:
     else:
         combos = lesion_combinations(n, args.k)
     weights = combination_weights(combos, n)
-    steps = _steps(args, inflow.period)
+    steps = resolve_steps(args, inflow.period, conv,
+                          scenario_cfl_model(args.scenario, base, lesions, inflow, conv), NAME)
     from ..treatment.search import planned_manifest
 
     search_settings = _settings(args, steps, conv)

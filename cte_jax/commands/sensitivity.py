@@ -22,10 +22,12 @@ import numpy as np
 from ..conventions import CONVENTIONS
 from ._common import (
     CommandError,
+    add_dt_argument,
     anderson_depth,
-    positive_float,
     positive_int,
     print_json,
+    resolve_steps,
+    scenario_cfl_model,
     write_json,
 )
 from ._output import add_out_argument, atomic_output_dir, check_out_args
@@ -61,8 +63,7 @@ def add_model_arguments(p: argparse.ArgumentParser, *, scenario_default: str = "
     p.add_argument("--convention", choices=sorted(CONVENTIONS), default=None,
                    help="model convention (default: colebank2021 for a reference "
                    "directory, consistent otherwise)")
-    p.add_argument("--dt", type=positive_float, default=None,
-                   help="time step (s); default T/16384 (the reference)")
+    add_dt_argument(p)
     p.add_argument("--start", choices=("periodic", "rest"), default="periodic",
                    help="what the differentiated periods start from: the periodic state "
                    "of the nominal model (default; one convergence-loop run first) or rest")
@@ -104,15 +105,17 @@ def periods_of(args) -> int:
     return WARM_PERIODS if getattr(args, "start", "rest") == "periodic" else COLD_PERIODS
 
 
-def settings_from(args, inflow):
-    """(steps per period, SolverSettings) from --dt, --periods, --samples."""
+def settings_from(args, inflow, convention: str, cheap_model):
+    """(steps per period, SolverSettings) from --dt, --periods, --samples.
+
+    `cheap_model() -> Model` sizes `--dt auto` (see `resolve_steps`).
+    """
     from ..solver import SolverSettings
-    from .simulate import _steps
 
     periods = periods_of(args)
     if periods < 1:
         raise CommandError(f"--periods must be ≥ 1, got {periods}")
-    steps = _steps(args, inflow.period)
+    steps = resolve_steps(args, inflow.period, convention, cheap_model, getattr(args, "command", None) or NAME)
     samples = int(args.samples)
     if samples < 1 or steps % samples:
         raise CommandError(f"--samples ({samples}) must divide the {steps} steps per period")
@@ -133,7 +136,8 @@ def build_models(args, *, baseline: bool):
     from .sweep import _base
 
     base, lesions, inflow, conv = _base(args)
-    steps, settings = settings_from(args, inflow)
+    steps, settings = settings_from(
+        args, inflow, conv, scenario_cfl_model(args.scenario, base, lesions, inflow, conv))
     cm = scenario(args.scenario, base, lesions, inflow=inflow, steps_per_period=steps,
                   convention=conv, outlet_kind="fast")
     info = {"scenario": args.scenario, "convention": conv, "steps_per_period": steps,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -14,10 +13,12 @@ from ..units import PERIOD
 from ._common import (
     CommandError,
     add_anderson_argument,
+    add_dt_argument,
     anderson_depth,
-    positive_float,
     positive_int,
     print_json,
+    resolve_steps,
+    scenario_cfl_model,
     write_json,
 )
 from ._output import add_out_argument, atomic_output_dir, check_out_args
@@ -53,8 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--outlet", choices=("exact", "fast"), default="fast",
                    help="structured-tree outlet: fast (pole–residue IIR fit, default) or "
                    "exact (block-FFT one-period convolution)")
-    p.add_argument("--dt", type=positive_float, default=None,
-                   help="time step (s); default T/16384 (the reference)")
+    add_dt_argument(p)
     p.add_argument("--max-periods", type=positive_int, default=20, help="cap of the convergence loop")
     p.add_argument(
         "--scenario", choices=("normotensive", "a", "b", "c", "d"), default=None,
@@ -112,15 +112,22 @@ def _build(args):
     if args.network is None:
         case = default_case()
         inflow = _inflow(args, case.inflow)
-        steps = _steps(args, inflow.period)
         conv = args.convention or "consistent"
+        from ..wall import StiffnessLaw
+
+        def cheap():
+            from ..timestep import placeholder_outlet
+
+            return Model.build(case.network, inflow=inflow, stiffness=StiffnessLaw(*case.k_large),
+                               convention=conv, outlet=placeholder_outlet(
+                                   len(case.network.topology.terminals)))
+
+        steps = resolve_steps(args, inflow.period, conv, cheap, NAME)
         out = tree_outlet(
             case.network, inflow=inflow, steps_per_period=steps, k_sa=tuple(case.k_small),
             z_trm=case.z_terminal, alpha=case.alpha, beta=case.beta, r_min=case.r_min,
             convention=conv, kind=args.outlet,
         )
-        from ..wall import StiffnessLaw
-
         model = Model.build(case.network, outlet=out, inflow=inflow,
                             stiffness=StiffnessLaw(*case.k_large), convention=conv)
         return model, steps
@@ -130,9 +137,18 @@ def _build(args):
             raise CommandError("--inflow is required with a reference case directory "
                                "(e.g. inputs/QIN.dat)")
         inflow = _inflow(args, None)
-        steps = _steps(args, inflow.period)
-        return reference_model(path, inflow, steps_per_period=steps,
-                               convention=args.convention or "colebank2021",
+        conv = args.convention or "colebank2021"
+
+        def cheap():
+            from ..io.reference_text import read_reference_inputs
+            from ..timestep import placeholder_outlet
+
+            inputs = read_reference_inputs(path)
+            return reference_model(inputs, inflow, convention=conv, outlet=placeholder_outlet(
+                len(inputs.network.topology.terminals)))
+
+        steps = resolve_steps(args, inflow.period, conv, cheap, NAME)
+        return reference_model(path, inflow, steps_per_period=steps, convention=conv,
                                outlet_kind=args.outlet), steps
     if path.suffix.lower() in (".yaml", ".yml"):
         import jax.numpy as jnp
@@ -141,13 +157,15 @@ def _build(args):
 
         case = read_openbf(path)
         inflow = _inflow(args, case.inflow)
-        steps = _steps(args, inflow.period)
         wk = [case.windkessel[t] for t in case.network.terminals]
         out = Windkessel(r1=jnp.asarray([w[0] for w in wk]), r2=jnp.asarray([w[1] for w in wk]),
                          compliance=jnp.asarray([w[2] for w in wk]))
+        conv = args.convention or "consistent"
         model = Model.build(case.network, outlet=out, inflow=inflow, ehr=case.ehr,
                             rho=case.rho, mu=case.mu, gamma_profile=case.gamma_profile,
-                            convention=args.convention or "consistent")
+                            convention=conv)
+        # a Windkessel outlet does not depend on the step: the model itself sizes it
+        steps = resolve_steps(args, inflow.period, conv, lambda: model, NAME)
         return model, steps
     raise CommandError(f"{path}: give a reference case directory or an openBF .yaml file")
 
@@ -188,23 +206,14 @@ def _build_scenario(args):
                 raise CommandError(f"no lesions.csv next to {path}; give --lesions FILE")
             lesions = read_lesions(found[0])
         conv = args.convention or "colebank2021"
-    steps = _steps(args, inflow.period)
-    cm = scenario(args.scenario, base, () if lesions is None else lesions, inflow=inflow,
+    lesions = () if lesions is None else lesions
+    steps = resolve_steps(args, inflow.period, conv,
+                          scenario_cfl_model(args.scenario, base, lesions, inflow, conv), NAME)
+    cm = scenario(args.scenario, base, lesions, inflow=inflow,
                   steps_per_period=steps, convention=conv, outlet_kind=args.outlet)
     return cm, steps
 
 
-def _steps(args, period: float, command: str = "simulate") -> int:
-    if args.dt is None:
-        return 16384
-    if not args.dt > 0:
-        raise CommandError(f"--dt must be positive, got {args.dt}")
-    steps = int(round(period / args.dt))
-    if steps % 1024:
-        steps = max(1024, int(round(steps / 1024)) * 1024)
-        print(f"cte-jax {command}: dt rounded to T/{steps} = {period / steps:.4e} s "
-              "(a multiple of 1024 steps per period)", file=sys.stderr)
-    return steps
 
 
 def run(args: argparse.Namespace) -> int:
@@ -213,6 +222,7 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from ..solver import SolverSettings, Status, simulate
+    from ..timestep import refined_steps
     from ..units import MMHG
 
     check_analysis_arguments(args)
@@ -221,35 +231,47 @@ def run(args: argparse.Namespace) -> int:
     prog = Progress(NAME, quiet=args.quiet)
     prog.stage("setup", "setup: reading the network, building the model and its outlet "
                "trees …")
-    cm = None
-    if args.scenario is not None:
-        cm, steps = _build_scenario(args)
-        model = cm.model
-    else:
-        model, steps = _build(args)
-    actx = prepare_analysis(args, model if cm is None else cm.base_model())
-    jax.block_until_ready(model)
-    prog.stage("compile", f"compile: the solver for {model.n_vessels} vessels, "
-               f"{steps} steps per period …")
-    tol = SolverSettings().tol_mmhg2
-    progress = prog.convergence(args.max_periods, tol)
-    # With --quiet no progress callback goes into the program: a program with a host
-    # callback is never stored in the persistent compilation cache.
-    settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
-                              progress=None if args.quiet else progress,
-                              anderson=anderson_depth(args, model.convention.name))
-    fn = jax.jit(lambda m: simulate(m, settings=settings))
-    t0 = time.perf_counter()
-    compiled = fn.lower(model).compile()
-    t_compile = time.perf_counter() - t0
-    prog.stage("run", f"run: periods until the change per period is below {tol:.0e} "
-               f"mmHg² (cap --max-periods {args.max_periods}) …")
-    t0 = time.perf_counter()
-    try:
-        sol = jax.block_until_ready(compiled(model))
-    finally:
-        progress.close()
-    t_run = time.perf_counter() - t0
+    t_compile = t_run = 0.0
+    reruns: list[dict] = []
+    while True:  # more than once only when an automatic step crosses the CFL limit
+        cm = None
+        if args.scenario is not None:
+            cm, steps = _build_scenario(args)
+            model = cm.model
+        else:
+            model, steps = _build(args)
+        actx = prepare_analysis(args, model if cm is None else cm.base_model())
+        jax.block_until_ready(model)
+        prog.stage("compile", f"compile: the solver for {model.n_vessels} vessels, "
+                   f"{steps} steps per period …")
+        tol = SolverSettings().tol_mmhg2
+        progress = prog.convergence(args.max_periods, tol)
+        # With --quiet no progress callback goes into the program: a program with a host
+        # callback is never stored in the persistent compilation cache.
+        settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
+                                  progress=None if args.quiet else progress,
+                                  anderson=anderson_depth(args, model.convention.name))
+        fn = jax.jit(lambda m, s=settings: simulate(m, settings=s))
+        t0 = time.perf_counter()
+        compiled = fn.lower(model).compile()
+        t_compile += time.perf_counter() - t0
+        prog.stage("run", f"run: periods until the change per period is below {tol:.0e} "
+                   f"mmHg² (cap --max-periods {args.max_periods}) …")
+        t0 = time.perf_counter()
+        try:
+            sol = jax.block_until_ready(compiled(model))
+        finally:
+            progress.close()
+        t_run += time.perf_counter() - t0
+        if not (getattr(args, "dt_rule", None) == "auto" and len(reruns) < 3
+                and int(sol.status) == Status.CFL_VIOLATED):
+            break
+        finer = refined_steps(steps, float(sol.stats.max_cfl), cfl_max=settings.cfl_max)
+        reruns.append({"steps_per_period": steps, "max_cfl": float(sol.stats.max_cfl)})
+        prog.line(f"the Courant number reached {float(sol.stats.max_cfl):.3f} > {settings.cfl_max} "
+                  f"at dt = T/{steps}: rerunning at T/{finer} (--dt auto)")
+        args.steps_override = finer
+        prog.stage("setup", "setup: the model at the finer step …")
     prog.end_stage()
     t_setup = prog.marks.get("setup", 0.0)
     lesion_rows = []
@@ -278,6 +300,9 @@ def run(args: argparse.Namespace) -> int:
         "compile_time_s": t_compile,
         "run_time_s": t_run,
         "steps_per_period": steps,
+        "dt_rule": getattr(args, "dt_rule", None) or "fixed",
+        "max_cfl": float(sol.stats.max_cfl),
+        "cfl_reruns": reruns,
         "convention": model.convention.name,
         "outlet": args.outlet,
         "n_vessels": topo.n_vessels,

@@ -20,10 +20,12 @@ from ..conventions import CONVENTIONS
 from ._common import (
     CommandError,
     add_anderson_argument,
+    add_dt_argument,
     anderson_depth,
-    positive_float,
     positive_int,
     print_json,
+    resolve_steps,
+    scenario_cfl_model,
     write_json,
 )
 from ._output import add_out_argument, atomic_output_dir, check_out_args
@@ -76,8 +78,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "from 1.5 to 0.003, geometric)")
     p.add_argument("--only", choices=("ring", "web"), default=None,
                    help="run one sweep only")
-    p.add_argument("--dt", type=positive_float, default=None,
-                   help="time step (s); default T/16384 (the reference)")
+    add_dt_argument(p)
     p.add_argument("--max-periods", type=positive_int, default=20, help="cap of the convergence loop")
     add_out_argument(p, help="write sweep_ring.csv, sweep_web.csv, summary.json, sweep.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
@@ -122,7 +123,6 @@ def run(args: argparse.Namespace) -> int:
 
     from ..case_model import lesion_sweep, scenario
     from ..solver import SolverSettings, Status
-    from .simulate import _steps
 
     sev = np.asarray(args.severities, dtype=float)
     kp = np.asarray(args.k_perm, dtype=float)
@@ -131,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
     if np.any(kp <= 0):
         raise CommandError(f"--k-perm values must be positive, got {args.k_perm}")
     base, lesions, inflow, conv = _base(args)
-    steps = _steps(args, inflow.period, "sweep")
+    steps = resolve_steps(args, inflow.period, conv,
+                          scenario_cfl_model(args.scenario, base, lesions, inflow, conv), NAME)
     settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
                               anderson=anderson_depth(args, conv))
     summary: dict = {"scenario": args.scenario, "convention": conv, "outlet": args.outlet,
