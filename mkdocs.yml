@@ -48,6 +48,7 @@ nav:
   - Scenarios: scenarios.md
   - Analysis: analysis.md
   - Virtual BPA: bpa.md
+  - BPA ranking under uncertainty: uncertain_bpa.md
   - Searches on a cluster: cluster.md
   - Selection and inference: select_infer.md
   - Conventions: conventions.md

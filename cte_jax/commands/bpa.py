@@ -117,6 +117,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     add_anderson_argument(p)
     add_quiet_argument(p)
+    from .bpa_posterior import add_posterior_arguments
+
+    add_posterior_arguments(p)
 
 
 def default_chunk(devices) -> int:
@@ -230,6 +233,15 @@ def _tissue(args, base):
 
 def run(args: argparse.Namespace) -> int:
     """Execute the command (in this process, or its chunks on a Dask cluster)."""
+    from . import bpa_posterior
+
+    if getattr(args, "posterior", None) is not None:
+        return bpa_posterior.run(args)
+    given = [o for o in bpa_posterior.POSTERIOR_ONLY if getattr(args, o, None) is not None]
+    if given:
+        opt = "--" + given[0].replace("from_dir", "from").replace("_", "-")
+        raise CommandError(f"{opt} is an option of the ranking under uncertainty; it needs "
+                           "--posterior DRAWS")
     if args.scheduler is None:
         if args.compile_cache is not None:
             raise CommandError("--compile-cache is for the workers of --scheduler")
