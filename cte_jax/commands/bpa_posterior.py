@@ -160,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("--posterior runs in this process; --scheduler is not supported")
     if args.chunk is not None and args.chunk < 1:
         raise CommandError(f"--chunk must be ≥ 1, got {args.chunk}")
+    _use_cpu_devices(args.cpu_devices)  # before the first JAX operation
     post = Path(args.posterior)
     try:
         draws_all = U.read_draws(post)
@@ -183,7 +184,6 @@ def run(args: argparse.Namespace) -> int:
     weights = combination_weights(combos, n)
     draws = U.thin_draws(draws_all, args.draws or 32, seed)
     s_n, c_n = len(draws), len(combos)
-    _use_cpu_devices(args.cpu_devices)
     import jax
 
     if args.chunk is None:
@@ -208,20 +208,26 @@ def run(args: argparse.Namespace) -> int:
     try:
         cm = scenario(args.scenario, base, lesions, inflow=inflow, steps_per_period=steps,
                       convention=conv, outlet_kind="fast")
-        bpa.make_plan(cm, outlet_mode=args.outlet_mode)  # the nominal checks
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    count = prog.counter(s_n, "draw models")
-    plans = []
+    count = prog.counter(s_n, "draw models (case, trees, plan)")
+    count(0)
+    plans: list = []
+    seen: dict[bytes, int] = {}  # a repeated draw (an MCMC chain that stayed) is built once
     try:
         for s in range(s_n):
-            vals = dict(zip(draws.names, (float(x) for x in draws.theta[s]), strict=True))
-            try:
-                plans.append(bpa.make_plan(U.draw_case_model(cm, vals),
-                                           outlet_mode=args.outlet_mode))
-            except ValueError as exc:
-                raise CommandError(f"draw {s} (chain {draws.chain[s]}, draw "
-                                   f"{draws.draw[s]}): {exc}") from None
+            key = np.ascontiguousarray(draws.theta[s]).tobytes()
+            if key in seen:
+                plans.append(plans[seen[key]])
+            else:
+                seen[key] = s
+                vals = dict(zip(draws.names, (float(x) for x in draws.theta[s]), strict=True))
+                try:
+                    plans.append(bpa.make_plan(U.draw_case_model(cm, vals),
+                                               outlet_mode=args.outlet_mode))
+                except ValueError as exc:
+                    raise CommandError(f"draw {s} (chain {draws.chain[s]}, draw "
+                                       f"{draws.draw[s]}): {exc}") from None
             count(s + 1)
     finally:
         count.close()
@@ -241,6 +247,7 @@ def run(args: argparse.Namespace) -> int:
     prog.line(f"setup: the untreated case of each draw to its periodic state (at most "
               f"{args.pre_max_periods} periods) …")
     count = prog.counter(s_n, "untreated runs")
+    count(0)
     try:
         states, baselines, pre_status = U.pre_treatment_states(
             plans, conv_settings, perfusion=perfusion, on_draw=lambda i, _n: count(i))
@@ -347,6 +354,8 @@ def _summary(args, rk, draws, draws_all, good, pre_status, baselines, res, combo
                    "warm_start": "each draw's untreated periodic state"},
         "top": [entry(int(c)) for c in rk.order[:10]],
         "search": res.stats, "setup_s": t_setup,
+        "per_member_s": res.stats.get("run_s", 0.0) / max(res.stats.get("chunks_computed", 0)
+                                                          * res.stats.get("chunk_size", 1), 1),
         "kl_note": None if perfusion is not None else
         "no lung tissue / 3D geometry for this network: KL not computed",
     }  # fmt: skip
@@ -380,7 +389,7 @@ def _figure(out: Path, rk, baselines) -> None:
         ax.set_xlabel("post-treatment mPAP (mmHg): median and 90 % interval over the draws")
         ax.set_title(f"BPA ranking over {rk.n_draws} posterior draws (by {rk.rank_by})")
         if b.size:
-            ax.legend(loc="lower right", fontsize=8)
+            ax.legend(loc="best", fontsize=8)
         fig.tight_layout()
         fig.savefig(fig_dir / "uncertain_ranking.png", dpi=100)
         plt.close(fig)

@@ -10,10 +10,12 @@ Solver-independent infrastructure of the virtual BPA study (Colebank et al. 2021
 - [`cte_jax.treatment.ranking`][cte_jax.treatment.ranking]: Pareto front and weighted
   score of the changes in mean MPA pressure, MPA reflection and perfusion KL;
 - [`cte_jax.treatment.bpa`][cte_jax.treatment.bpa]: the physics — the treated case-(d)
-  model as a pure JAX function of the weights, and the batched metric function.
+  model as a pure JAX function of the weights, and the batched metric function;
+- [`cte_jax.treatment.uncertain`][cte_jax.treatment.uncertain]: the treatments under
+  posterior draws of the case's parameters, P(best), P(top 3) and intervals.
 """
 
-from . import bpa, combos, ranking, search
+from . import bpa, combos, ranking, search, uncertain
 from .combos import (
     ComboError,
     combination_weights,
@@ -61,6 +63,7 @@ __all__ = [
     "read_results_csv",
     "run_search",
     "search",
+    "uncertain",
     "validate_combos",
     "weighted_score",
     "weights_to_combos",

@@ -481,14 +481,23 @@ def pre_treatment_states(
 
     Returns:
         (final states, baseline metrics per draw as `bpa.solution_metrics`, status [S]).
+        A plan object given twice (a repeated draw) is run once.
     """
     states, base, status = [], [], []
+    done: dict[int, int] = {}  # the same plan object twice (a repeated draw) runs once
     for s, plan in enumerate(plans):
-        sol = _untreated(plan.model, settings)
-        states.append(sol.final_state)
-        base.append({k: np.asarray(v) for k, v in
-                     bpa.solution_metrics(plan, plan.model, sol, perfusion=perfusion).items()})
-        status.append(int(sol.status))
+        if id(plan) in done:
+            j = done[id(plan)]
+            states.append(states[j])
+            base.append(base[j])
+            status.append(status[j])
+        else:
+            done[id(plan)] = s
+            sol = _untreated(plan.model, settings)
+            states.append(sol.final_state)
+            base.append({k: np.asarray(v) for k, v in
+                         bpa.solution_metrics(plan, plan.model, sol, perfusion=perfusion).items()})
+            status.append(int(sol.status))
         if on_draw is not None:
             on_draw(s + 1, len(plans))
     return states, base, np.asarray(status, dtype=np.int64)
