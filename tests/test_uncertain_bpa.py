@@ -321,3 +321,26 @@ def test_rank_over_draws_counts_like_a_loop_and_excludes_failures():
     assert np.all(np.diff(r.p_best[r.order]) <= 0)
     with pytest.raises(ValueError, match="unknown ranking criterion"):
         U.rank_over_draws(metrics, ok, base, combos, rank_by="cost")
+
+
+@pytest.mark.slow  # a forward-mode compile of the solver: about a minute on 2 loaded cores
+def test_draw_metric_function_is_differentiable_in_w(cm):
+    """d mPAP / dw of a (draw, treatment) member by forward mode = central differences."""
+    nom = U.nominal_values(cm.case)
+    plans = [bpa.make_plan(U.draw_case_model(cm, v))
+             for v in ({}, {"severity[0]": 0.85, "z_trm[downstream]": 1.2 * nom["z_trm[downstream]"]})]  # fmt: skip
+    states, _, _ = U.pre_treatment_states(plans, PRE)
+    fn = U.make_draw_metrics(U.DrawStack.build(plans), U.DrawStack.build(states), TREAT,
+                             n_lesions=4)  # fmt: skip
+
+    def mpap(w):
+        return fn(jnp.concatenate([w, jnp.array([0.0, 1.0])])[None])["mpap"][0]
+
+    w0 = jnp.array([0.5, 0.3, 0.0, 0.2])
+    v = jnp.array([1.0, -0.5, 0.25, 0.0])
+    _, d = jax.jit(lambda w: jax.jvp(mpap, (w,), (v,)))(w0)
+    f = jax.jit(mpap)
+    h = 1e-4
+    fd = (float(f(w0 + h * v)) - float(f(w0 - h * v))) / (2 * h)
+    assert abs(float(d)) > 1e-3
+    assert float(d) == pytest.approx(fd, rel=1e-4)
