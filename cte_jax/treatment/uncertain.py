@@ -135,7 +135,8 @@ def _read_npz(p: Path) -> PosteriorDraws:
             for k in ("names", "theta"):
                 if k not in keys:
                     raise DrawsError(f"{p}: no {k!r} array (keys: {', '.join(sorted(keys))})")
-            names = tuple(str(x) for x in np.asarray(z["names"]).reshape(-1))
+            names = tuple(x.decode() if isinstance(x, bytes) else str(x)
+                          for x in np.asarray(z["names"]).reshape(-1).tolist())  # fmt: skip
             theta = np.asarray(z["theta"])
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         if isinstance(exc, DrawsError):
