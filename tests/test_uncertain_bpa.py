@@ -9,7 +9,6 @@ bad draws files fail in one line before anything is simulated.
 
 from __future__ import annotations
 
-import dataclasses
 import re
 
 import jax
@@ -18,7 +17,7 @@ import numpy as np
 import pytest
 from test_bpa_physics import LESIONS, STEPS, small_base
 
-from cte_jax.case_model import case_model
+from cte_jax.case_model import CaseModel, case_model, with_lesion_values
 from cte_jax.inflow import parametric_inflow
 from cte_jax.scenarios import build_case
 from cte_jax.solver import SolverSettings, simulate
@@ -108,11 +107,13 @@ def test_probabilities_equal_a_brute_force_loop(cm):
     run_one = jax.jit(lambda p, w, s0: bpa.treatment_metrics(p, w, TREAT, initial=s0))
     first, top2 = np.zeros(3), np.zeros(3)
     for s, t in enumerate(th):
-        les = [dataclasses.replace(x, value=float(t[i])) if i < 3 else x
-               for i, x in enumerate(LESIONS)]  # fmt: skip
-        cm_s = case_model(build_case(small_base(), "d", les), inflow=parametric_inflow(),
-                          steps_per_period=STEPS)  # fmt: skip
-        plan = bpa.make_plan(cm_s)
+        # the draw by hand: severities 0, 1 with the length rule, K_perm of web 2 (lesion
+        # list order: rings 0, 1, webs 2, 3), the grid kept
+        m = cm.model
+        ls = 0.25 * t[:2] * np.asarray(m.rings.vessel_length)
+        m = with_lesion_values(m, severity=t[:2], ring_length=ls,
+                               k_perm=[t[2], float(m.webs.k_perm[1])])  # fmt: skip
+        plan = bpa.make_plan(CaseModel(model=m, case=cm.case))
         pre = run_pre(plan.model)
         mp = []
         for c in range(3):
@@ -167,6 +168,15 @@ def test_draws_files_and_their_errors(cm, tmp_path):
         with pytest.raises(U.DrawsError, match=re.escape(msg)) as e:
             U.check_draws(U.read_draws(tmp_path / "bad.npz"), case)
         assert "\n" not in str(e.value)
+    # a severity draw keeps the static structure (grid N) and moves the ring length
+    m1 = U.draw_case_model(cm, {"severity[1]": 0.7, "k_perm[3]": 0.02}).model
+    assert jax.tree_util.tree_structure(m1) == jax.tree_util.tree_structure(cm.model)
+    v, L = int(cm.model.rings.vessel[1]), float(cm.model.rings.vessel_length[1])
+    assert float(m1.network.length[v]) == pytest.approx(L - 0.25 * 0.7 * L, rel=1e-14)
+    assert float(m1.network.length[int(cm.model.rings.vessel[0])]) == float(
+        cm.model.network.length[int(cm.model.rings.vessel[0])])
+    assert np.asarray(m1.webs.k_perm).tolist() == [0.009, 0.02]
+    assert U.draw_case_model(cm, {"severity[1]": 0.9}).model is cm.model  # θ⁰: untouched
     (tmp_path / "ragged.csv").write_text("severity[0],k_perm[2]\n0.9,0.01\n0.8\n")
     with pytest.raises(U.DrawsError, match="ragged.csv:3"):
         U.read_draws(tmp_path / "ragged.csv")

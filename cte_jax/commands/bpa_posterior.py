@@ -223,11 +223,15 @@ def run(args: argparse.Namespace) -> int:
                 seen[key] = s
                 vals = dict(zip(draws.names, (float(x) for x in draws.theta[s]), strict=True))
                 try:
-                    plans.append(bpa.make_plan(U.draw_case_model(cm, vals),
-                                               outlet_mode=args.outlet_mode))
+                    plan = bpa.make_plan(U.draw_case_model(cm, vals),
+                                         outlet_mode=args.outlet_mode)
+                    if plans and jax.tree.structure(plan) != jax.tree.structure(plans[0]):
+                        raise ValueError("its model has another static structure than draw "
+                                         "0's (grid, pole counts, lesion sites)")
                 except ValueError as exc:
                     raise CommandError(f"draw {s} (chain {draws.chain[s]}, draw "
                                        f"{draws.draw[s]}): {exc}") from None
+                plans.append(plan)
             count(s + 1)
     finally:
         count.close()
@@ -266,7 +270,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
                                   anderson=depth)
-    plan_stack, state_stack = U.DrawStack.build(plans), U.DrawStack.build(states)
+    try:
+        plan_stack, state_stack = U.DrawStack.build(plans), U.DrawStack.build(states)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
     fn = U.make_draw_metrics(plan_stack, state_stack, settings, n_lesions=n,
                              perfusion=perfusion)
     t_setup = time.perf_counter() - t_start

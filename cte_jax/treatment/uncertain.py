@@ -15,15 +15,15 @@ and summarises, per treatment,
   lesion, over the draws where the treatment's run is OK.
 
 **Per-draw model** ([`draw_case_model`][cte_jax.treatment.uncertain.draw_case_model],
-host): the case is rebuilt from θ_s like the nominal case is built from its inputs —
-lesion severities and K_perm replace the lesion list's values (a ring's length follows
-its severity by the length rule unless the lesion list gives it), global k^la, k^sa
-and per-region k3^sa, Z_trm scale the case's per-vessel / per-outlet values by
-θ/θ⁰ (the remodelling factors kept, as in [`ParameterSet`][cte_jax.sensitivity.ParameterSet]);
-changed trees are refitted with the nominal poles fixed (as `ParameterSet.to_model`),
-unchanged ones keep the nominal outlet. Then [`make_plan`][cte_jax.treatment.bpa.make_plan].
-At θ_s = θ⁰ every step reproduces its input exactly (factors are exactly 1, the same
-host code runs on the same values), so the draw's plan *is* the nominal plan.
+host), as [`ParameterSet.to_model`][cte_jax.sensitivity.ParameterSet] maps θ (the
+model `cte-jax infer` fits): global k^la, k^sa and per-region k3^sa, Z_trm scale the
+case's per-vessel / per-outlet values by θ/θ⁰ (the remodelling factors kept) and the
+model is built by the nominal code path, changed trees refitted with the nominal
+poles fixed, unchanged ones keeping the nominal outlet; severities and K_perm are set
+with [`with_lesion_values`][cte_jax.case_model.with_lesion_values] (the ring's grid
+N kept, its length by the length rule). Then [`make_plan`][cte_jax.treatment.bpa.make_plan].
+At θ_s = θ⁰ nothing is changed (a step runs only where a value differs), so the
+draw's plan *is* the nominal plan.
 
 **Batch.** The S plans and the S pre-treatment periodic states are stacked
 ([`DrawStack`][cte_jax.treatment.uncertain.DrawStack]: a leaf equal in every draw is
@@ -64,7 +64,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..case_model import CaseModel, case_model, case_network
-from ..scenarios import Case, build_case
+from ..scenarios import Case
 from ..solver import SolverSettings, simulate
 from . import bpa
 from .combos import atomic_write_bytes, combo_header
@@ -330,20 +330,16 @@ def check_draws(draws: PosteriorDraws, case: Case) -> None:
 
 
 def draw_case(case: Case, values: Mapping[str, float]) -> Case:
-    """The case at parameter values `values` (names of [`nominal_values`][cte_jax.treatment.uncertain.nominal_values]; host).
+    """The case with the stiffness and tree parameters of `values` (host).
 
-    Lesion values replace the lesion list's and the case is built again
-    ([`build_case`][cte_jax.scenarios.build_case]); k^la and k^sa factors θ/θ⁰ scale
-    the per-vessel (per-outlet) values, `k3_sa[r]`, `z_trm[r]` those of region r.
-    Names absent from `values` stay nominal; at θ⁰ the case is the input's exactly.
+    k^la and k^sa factors θ/θ⁰ scale the per-vessel (per-outlet) values, `k3_sa[r]`,
+    `z_trm[r]` those of region r (names of
+    [`nominal_values`][cte_jax.treatment.uncertain.nominal_values]; absent names stay
+    nominal, and at θ⁰ every array is the input's). Lesion values are not applied
+    here (the case's lesion list stays nominal; see
+    [`draw_case_model`][cte_jax.treatment.uncertain.draw_case_model]).
     """
     nominal = nominal_values(case)
-    lesions = list(case.lesions)
-    for i, les in enumerate(lesions):
-        key = f"{'severity' if les.kind == 'ring' else 'k_perm'}[{i}]"
-        if key in values:
-            lesions[i] = dataclasses.replace(les, value=float(values[key]))
-    new = build_case(case.base_network, case.parameters, tuple(lesions))
 
     def factor(name: str) -> float:
         return float(values[name]) / nominal[name] if name in values else 1.0
@@ -352,11 +348,11 @@ def draw_case(case: Case, values: Mapping[str, float]) -> Case:
         f = factor(name)
         return np.asarray(arr) if f == 1.0 else np.asarray(arr) * f
 
-    k1, k2, k3 = (scaled(k, f"k{j + 1}_la") for j, k in enumerate((new.k1, new.k2, new.k3)))
-    tr = new.trees
+    k1, k2, k3 = (scaled(k, f"k{j + 1}_la") for j, k in enumerate((case.k1, case.k2, case.k3)))
+    tr = case.trees
     t1, t2, t3 = (scaled(k, f"k{j + 1}_sa") for j, k in enumerate((tr.k1, tr.k2, tr.k3)))
     z = np.asarray(tr.z_trm)
-    region, names = _regions(new)
+    region, names = _regions(case)
     f3 = np.array([factor(f"k3_sa[{nm}]") for nm in names])[region]
     fz = np.array([factor(f"z_trm[{nm}]") for nm in names])[region]
     if np.any(f3 != 1.0):
@@ -364,7 +360,7 @@ def draw_case(case: Case, values: Mapping[str, float]) -> Case:
     if np.any(fz != 1.0):
         z = z.astype(float) * fz
     trees = dataclasses.replace(tr, k1=t1, k2=t2, k3=t3, z_trm=z)
-    return dataclasses.replace(new, k1=k1, k2=k2, k3=k3, trees=trees)
+    return dataclasses.replace(case, k1=k1, k2=k2, k3=k3, trees=trees)
 
 
 def _same_trees(a, b) -> bool:
@@ -372,34 +368,79 @@ def _same_trees(a, b) -> bool:
                for f in ("k1", "k2", "k3", "z_trm", "r_root"))  # fmt: skip
 
 
+def _with_draw_lesions(cm: CaseModel, model: Any, values: Mapping[str, float]) -> Any:
+    """`model` with the draw's severities and K_perm (only where they differ from θ⁰).
+
+    As [`ParameterSet.to_model`][cte_jax.sensitivity.ParameterSet] does: through
+    [`with_lesion_values`][cte_jax.case_model.with_lesion_values], so the grid N of a
+    ring vessel is kept (a rebuilt case could change it, and the draws must share
+    one static structure); a changed ring's length follows the convention's rule
+    unless the lesion list gives its length; unchanged lesions keep their leaves.
+    """
+    from ..case_model import with_lesion_values
+    from ..lesions import ring_length
+
+    m = model
+    lesions = cm.case.lesions
+    if m.rings is not None:
+        sev0 = np.asarray(m.rings.severity, dtype=float)
+        sev = np.array([float(values.get(f"severity[{i}]", sev0[k]))
+                        for k, i in enumerate(m.rings.index)])  # fmt: skip
+        changed = sev != sev0
+        if changed.any():
+            ls0 = np.asarray(m.rings.length, dtype=float)
+            rule = np.asarray(ring_length(sev, np.asarray(m.rings.vessel_length),
+                                          m.convention.ring_length_rule))  # fmt: skip
+            fixed = np.array([lesions[i].length is not None for i in m.rings.index])
+            ls = np.where(changed & ~fixed, rule, ls0)
+            m = with_lesion_values(m, severity=sev, ring_length=ls)
+    if m.webs is not None:
+        k0 = np.asarray(m.webs.k_perm, dtype=float)
+        kp = np.array([float(values.get(f"k_perm[{i}]", k0[k]))
+                       for k, i in enumerate(m.webs.index)])  # fmt: skip
+        if np.any(kp != k0):
+            m = with_lesion_values(m, k_perm=kp)
+    return m
+
+
 def draw_case_model(cm: CaseModel, values: Mapping[str, float]) -> CaseModel:
     """The case model at parameter values `values` (host; see the module docstring).
+
+    Stiffness and tree parameters through [`draw_case`][cte_jax.treatment.uncertain.draw_case]
+    and the nominal [`case_model`][cte_jax.case_model.case_model] (the outlet is the
+    nominal one when the trees are unchanged, else refitted with the nominal poles
+    fixed); then the lesion values as `ParameterSet.to_model` applies them (grid kept).
 
     Arguments:
         cm: The nominal case model (fast tree outlet).
         values: `name -> value` (cgs); absent names stay nominal.
 
     Returns:
-        The [`CaseModel`][cte_jax.case_model.CaseModel]; the outlet is the nominal one
-        when the draw leaves the trees unchanged, else refitted with the nominal poles
-        fixed; every other field is built by the nominal code path.
+        The [`CaseModel`][cte_jax.case_model.CaseModel]; its `case` lesion list keeps
+        the nominal values (the model carries the draw's).
     """
     from ..model import tree_outlet
 
     case = draw_case(cm.case, values)
     m = cm.model
-    steps = int(m.outlet.n_steps)
-    outlet = m.outlet
-    if not _same_trees(case.trees, cm.case.trees):
-        tr = case.trees
-        outlet = tree_outlet(
-            case_network(case, m.convention), inflow=m.inflow, steps_per_period=steps,
-            k_sa=(tr.k1, tr.k2, tr.k3), z_trm=tr.z_trm, alpha=tr.alpha, beta=tr.beta,
-            r_min=tr.r_min, convention=m.convention, kind="fast",
-            poles=np.asarray(m.outlet.poles),
-        )  # fmt: skip
-    return case_model(case, inflow=m.inflow, steps_per_period=steps, convention=m.convention,
-                      outlet=outlet)  # fmt: skip
+    same_wall = all(np.array_equal(np.asarray(getattr(case, f)), np.asarray(getattr(cm.case, f)))
+                    for f in ("k1", "k2", "k3"))  # fmt: skip
+    if same_wall and _same_trees(case.trees, cm.case.trees):
+        model = m
+    else:
+        steps = int(m.outlet.n_steps)
+        outlet = m.outlet
+        if not _same_trees(case.trees, cm.case.trees):
+            tr = case.trees
+            outlet = tree_outlet(
+                case_network(case, m.convention), inflow=m.inflow, steps_per_period=steps,
+                k_sa=(tr.k1, tr.k2, tr.k3), z_trm=tr.z_trm, alpha=tr.alpha, beta=tr.beta,
+                r_min=tr.r_min, convention=m.convention, kind="fast",
+                poles=np.asarray(m.outlet.poles),
+            )  # fmt: skip
+        model = case_model(case, inflow=m.inflow, steps_per_period=steps,
+                           convention=m.convention, outlet=outlet).model  # fmt: skip
+    return CaseModel(model=_with_draw_lesions(cm, model, values), case=case)
 
 
 class DrawStack(eqx.Module):
