@@ -320,6 +320,19 @@ def test_rank_over_draws_counts_like_a_loop_and_excludes_failures():
         np.testing.assert_array_equal(r.p_best, first / s_n)
         np.testing.assert_array_equal(r.p_top3, top / s_n)
         assert r.best[5] == -1
+    # score: mean of the min-max normalised deltas of mpap and r_mpa over the feasible
+    r = U.rank_over_draws(metrics, ok, base, combos, rank_by="score")
+    first = np.zeros(c_n)
+    for s in range(s_n):
+        cs = [c for c in range(c_n) if ok[s, c]]
+        if not cs:
+            continue
+        sc = np.zeros(len(cs))
+        for crit in ("mpap", "r_mpa"):
+            d = np.array([metrics[crit][s, c] - base[s][crit] for c in cs])
+            sc += (d - d.min()) / (d.max() - d.min()) / 2
+        first[cs[int(np.argmin(sc))]] += 1
+    np.testing.assert_allclose(r.p_best, first / s_n, rtol=0, atol=0)
     np.testing.assert_array_equal(r.n_failed, (~ok).sum(axis=0))
     for c in range(c_n):
         v = metrics["mpap"][ok[:, c], c]
