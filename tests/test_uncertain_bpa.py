@@ -367,3 +367,27 @@ def test_draw_metric_function_is_differentiable_in_w(cm):
     fd = (float(f(w0 + h * v)) - float(f(w0 - h * v))) / (2 * h)
     assert abs(float(d)) > 1e-3
     assert float(d) == pytest.approx(fd, rel=1e-4)
+
+
+def test_top_k_of_a_nominal_search(tmp_path):
+    """`--top K --from DIR`: the K best successful rows of bpa_results.csv by the criterion."""
+    import argparse
+
+    from cte_jax.commands._common import CommandError
+    from cte_jax.commands.bpa_posterior import _candidates
+
+    d = tmp_path / "nominal"
+    d.mkdir()
+    rows = [("0,1", 1, 0, 30.0), ("0,2", 1, 0, 28.0), ("1,2", 0, 2, "nan"), ("1,3", 1, 0, 29.0),
+            ("2,3", 1, 0, 31.0)]  # fmt: skip
+    (d / "bpa_results.csv").write_text(
+        "treatment,lesion_1,lesion_2,ok,status,mpap\n"
+        + "".join(f"{i},{les},{ok},{st},{m}\n" for i, (les, ok, st, m) in enumerate(rows)))
+    args = argparse.Namespace(top=3, from_dir=str(d), combos=None, rank_by=None, k=2)
+    assert _candidates(args, 4).tolist() == [[0, 2], [1, 3], [0, 1]]
+    args.rank_by = "kl"
+    with pytest.raises(CommandError, match="no kl column"):
+        _candidates(args, 4)
+    args.rank_by, args.from_dir = None, str(tmp_path)
+    with pytest.raises(CommandError, match="no bpa_results.csv"):
+        _candidates(args, 4)
