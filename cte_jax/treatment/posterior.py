@@ -77,8 +77,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .inference import _KIND_BOTH, _KIND_LOWER, _KIND_UPPER, BoundTransform, ResidualFn
-from .inference import _dense_jvp_residual
+from .inference import (
+    _KIND_BOTH,
+    _KIND_LOWER,
+    _KIND_UPPER,
+    BoundTransform,
+    ResidualFn,
+    _dense_jvp_residual,
+)
 
 PRIOR_KINDS: tuple[str, ...] = ("uniform", "loguniform", "normal", "lognormal")
 """Prior kinds, in the order of their integer codes."""
