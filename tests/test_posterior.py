@@ -1,0 +1,284 @@
+"""NUTS posterior sampling and its diagnostics (cte_jax.treatment.posterior).
+
+Every check is against a known answer: the diagnostics on synthetic chains with
+known ESS / R̂ (iid normal draws, AR(1) chains with ESS = n(1 − φ)/(1 + φ), chains
+with shifted means or scales), the log-Jacobian and priors against autodiff and
+scipy, the potential's gradient against plain reverse mode and central differences,
+and the sampler against closed-form posteriors: a linear-Gaussian model with a
+normal prior (conjugate), and prior-only problems whose draws must follow the prior
+through every transform kind (which fails if a Jacobian term is wrong). Monte-Carlo
+tolerances come from the reported ESS.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import cte_jax  # noqa: F401  (float64)
+from cte_jax.treatment.inference import BoundTransform
+from cte_jax.treatment.posterior import (
+    Prior,
+    ess_bulk,
+    ess_tail,
+    log_abs_det_jacobian,
+    potential_energy,
+    read_draws,
+    resolve_priors,
+    rhat,
+    sample_posterior,
+    write_draws,
+)
+
+# ----------------------------------------------------------------------------- diagnostics
+
+
+def _ar1(rng, phi, chains, n):
+    x = np.zeros((chains, n))
+    e = rng.normal(size=(chains, n)) * np.sqrt(1 - phi**2)
+    x[:, 0] = rng.normal(size=chains)
+    for t in range(1, n):
+        x[:, t] = phi * x[:, t - 1] + e[:, t]
+    return x
+
+
+def test_diagnostics_on_chains_with_known_answers():
+    rng = np.random.default_rng(0)
+    c, n = 4, 2000
+    iid = rng.normal(size=(c, n, 2))
+    s = c * n
+    # (the autocorrelation-sum estimator scatters by ~8 % at this size)
+    assert np.all(np.abs(ess_bulk(iid) / s - 1) < 0.2), ess_bulk(iid)
+    assert np.all(np.abs(ess_tail(iid) / s - 1) < 0.25), ess_tail(iid)
+    assert np.all(rhat(iid) < 1.005)
+    # AR(1): ESS = n (1 − φ)/(1 + φ)
+    phi = 0.8
+    ar = _ar1(rng, phi, c, n)
+    expect = s * (1 - phi) / (1 + phi)
+    assert abs(float(ess_bulk(ar)) / expect - 1) < 0.25, (ess_bulk(ar), expect)
+    assert float(rhat(ar)) < 1.02
+    # shifted means: R̂ ≫ 1
+    shifted = iid[..., 0] + np.arange(c)[:, None] * 1.0
+    assert float(rhat(shifted)) > 1.2
+    # same mean, different scales: the bulk R̂ barely moves, the folded one does
+    scaled = iid[..., 0] * np.array([1.0, 1.0, 3.0, 3.0])[:, None]
+    assert float(rhat(scaled)) > 1.05
+    # a chain stuck at a constant gives nan ESS, not a number
+    assert np.isnan(ess_bulk(np.ones((2, 10)))).all()
+    with pytest.raises(ValueError, match="chains"):
+        rhat(np.zeros((2, 3)))
+
+
+# ----------------------------------------------------------------------------- pieces
+
+
+def test_log_jacobian_and_priors():
+    lo = np.array([0.0, 1.0, -np.inf, -np.inf])
+    hi = np.array([1.0, np.inf, 5.0, np.inf])
+    tr = BoundTransform.from_bounds(lo, hi, np.array([0.3, 1e8, -2.0, 7.0]))
+    u = jnp.array([0.4, -1.3, 2.1, 0.7])
+    np.testing.assert_allclose(np.asarray(log_abs_det_jacobian(tr, u)),
+                               np.log(np.asarray(jnp.diag(jax.jacfwd(tr.to_theta)(u)))),
+                               rtol=1e-12)
+    big = jnp.array([60.0, -60.0, 60.0, -60.0]) * 10
+    assert np.all(np.isfinite(np.asarray(log_abs_det_jacobian(tr, big))))
+    # log priors against scipy, up to a constant: differences between two points
+    pri = [Prior("loguniform", 1.0, 100.0), Prior("normal", loc=2.0, scale=0.5),
+           Prior("lognormal", loc=1.0, scale=0.3), None]
+    pset, plo, phi = resolve_priors(pri, [0, -np.inf, 0, -10], [np.inf, np.inf, np.inf, 10], 4)
+    np.testing.assert_array_equal(plo, [1.0, -np.inf, 0.0, -10.0])
+    np.testing.assert_array_equal(phi, [100.0, np.inf, np.inf, 10.0])
+    a, b = np.array([3.0, 1.7, 2.5, -3.0]), np.array([40.0, 2.9, 3.5, 4.0])
+    ref = [stats.loguniform(1, 100), stats.norm(2.0, 0.5), stats.lognorm(0.3, scale=np.e),
+           stats.uniform(-10, 20)]
+    for i in range(4):
+        pa = Prior() if pri[i] is None else pri[i]
+        one, *_ = resolve_priors([pa], plo[i:i + 1], phi[i:i + 1], 1)
+        got = float(one.log_prob(jnp.asarray(b[i:i + 1])) - one.log_prob(jnp.asarray(a[i:i + 1])))
+        want = ref[i].logpdf(b[i]) - ref[i].logpdf(a[i])
+        assert got == pytest.approx(want, abs=1e-12), i
+    assert float(pset.log_prob(jnp.asarray(b)) - pset.log_prob(jnp.asarray(a))) == pytest.approx(
+        sum(r.logpdf(y) - r.logpdf(x) for r, x, y in zip(ref, a, b)), abs=1e-12)
+
+
+def test_prior_and_bound_errors():
+    with pytest.raises(ValueError, match="unknown"):
+        Prior("gamma")
+    with pytest.raises(ValueError, match="loc"):
+        Prior("normal", loc=1.0)
+    with pytest.raises(ValueError, match="scale > 0"):
+        Prior.from_dict({"kind": "lognormal", "loc": 1.0, "scale": -1.0})
+    with pytest.raises(ValueError, match="unknown prior key"):
+        Prior.from_dict({"kind": "uniform", "mean": 1.0})
+    with pytest.raises(ValueError, match="loguniform"):
+        resolve_priors([Prior("loguniform")], [0.0], [np.inf], 1)
+    with pytest.raises(ValueError, match="do not overlap"):
+        resolve_priors([Prior("uniform", 5.0, 6.0)], [0.0], [1.0], 1)
+    with pytest.raises(ValueError, match="draws must be"):
+        sample_posterior(_lin_residual, np.zeros(2), args=_Y, draws=2)
+    with pytest.raises(ValueError, match="not strictly inside"):
+        sample_posterior(_lin_residual, np.array([0.0, 20.0]), bounds=(-10, 10), args=_Y)
+    assert Prior.from_dict({"kind": "normal", "loc": 1, "scale": 2}).to_dict() == {
+        "kind": "normal", "loc": 1.0, "scale": 2.0}
+
+
+# ----------------------------------------------------------------------------- linear Gaussian
+
+_RNG = np.random.default_rng(3)
+_A = _RNG.normal(size=(12, 2)) * np.array([1.0, 0.5])
+_SIG = 0.8
+_TRUE = np.array([0.7, -1.2])
+_Y = jnp.asarray(_A @ _TRUE + _SIG * _RNG.normal(size=12))
+_M0, _S0 = np.array([0.0, 0.0]), np.array([1.0, 2.0])  # normal prior
+_TRACES = {"n": 0}
+
+
+def _lin_residual(theta, y):
+    _TRACES["n"] += 1
+    return (jnp.asarray(_A) @ theta - y) / _SIG
+
+
+def _exact(y):
+    prec = _A.T @ _A / _SIG**2 + np.diag(1 / _S0**2)
+    cov = np.linalg.inv(prec)
+    return cov @ (_A.T @ np.asarray(y) / _SIG**2 + _M0 / _S0**2), cov
+
+
+def test_potential_gradient_is_exact_under_jit_and_vmap():
+    """∇U of the forward-mode rule (eq. 2) = plain reverse mode = central differences."""
+    pri = [Prior("normal", loc=0.0, scale=1.0), Prior("lognormal", loc=0.0, scale=1.0)]
+    pset, lo, hi = resolve_priors(pri, [-5.0, 0.0], [5.0, np.inf], 2)
+    tr = BoundTransform.from_bounds(lo, hi, np.array([0.5, 1.5]))
+
+    def plain(u):
+        th = tr.to_theta(u)
+        r = (jnp.asarray(_A) @ th - _Y) / _SIG
+        return 0.5 * r @ r - pset.log_prob(th) - jnp.sum(jnp.log(tr.derivative(u)))
+
+    def U(u):
+        return potential_energy(_lin_residual, u, tr, pset, _Y)
+
+    us = jnp.array([[0.3, -0.2], [-1.0, 0.8], [2.0, 1.5]])
+    v, g = jax.jit(jax.vmap(jax.value_and_grad(U)))(us)
+    v0, g0 = jax.jit(jax.vmap(jax.value_and_grad(plain)))(us)
+    np.testing.assert_allclose(np.asarray(v), np.asarray(v0), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g0), rtol=1e-10)
+    h = 1e-6
+    e = h * jnp.eye(2)
+    Uv = jax.jit(jax.vmap(U))
+    fd = (np.asarray(Uv(us[0] + e)) - np.asarray(Uv(us[0] - e))) / (2 * h)
+    np.testing.assert_allclose(np.asarray(g[0]), fd, rtol=1e-6)
+
+
+_PRIORS = [Prior("normal", loc=m, scale=s) for m, s in zip(_M0, _S0)] + [
+    Prior("lognormal", loc=1.0, scale=0.5), Prior("loguniform", 1.0, 100.0),
+    Prior("normal", loc=3.0, scale=2.0), Prior("normal", loc=0.0, scale=1.0)]
+_BOUNDS = ([-20.0, -20.0, 0.0, 0.0, -np.inf, -np.inf], [20.0, 20.0, np.inf, np.inf, np.inf, 0.0])
+_START = np.array([0.1, 0.1, 2.0, 10.0, 3.0, -0.5])
+
+
+def _joint_residual(theta, y):
+    """The linear-Gaussian residual of θ[:2]; θ[2:] enter no residual (prior only)."""
+    _TRACES["n"] += 1
+    return (jnp.asarray(_A) @ theta[:2] - y) / _SIG + 0.0 * jnp.sum(theta[2:])
+
+
+def _sample(y, seed, progress=None):
+    return sample_posterior(_joint_residual, _START, bounds=_BOUNDS, priors=_PRIORS, args=y,
+                            chains=4, warmup=300, draws=500, seed=seed, progress=progress)
+
+
+@pytest.fixture(scope="module")
+def joint():
+    seen = []
+    return _sample(_Y, 1, progress=lambda *a: seen.append(a)), seen
+
+
+def test_linear_gaussian_posterior_matches_the_conjugate_answer(joint):
+    """r = (Aθ − y)/σ with a normal prior and wide bounds: the posterior is
+    N(μ, Σ) in closed form. Means within 4 SD/√ESS, SDs and the correlation within
+    their Monte-Carlo error; a second data set reuses the compilation."""
+    res, seen = joint
+    mu, cov = _exact(_Y)
+    sd = np.sqrt(np.diag(cov))
+    assert res.theta.shape == (4, 500, 6) and res.log_density.shape == (4, 500)
+    assert res.divergences == 0 and np.all(res.rhat < 1.01), res.rhat
+    ess = res.ess_bulk[:2]
+    assert np.all(ess > 400), ess
+    assert np.all(np.abs(res.mean[:2] - mu) < 4 * sd / np.sqrt(ess)), (res.mean, mu)
+    assert np.all(np.abs(res.sd[:2] / sd - 1) < 4 * np.sqrt(0.5 / ess)), (res.sd, sd)
+    rho, rho_s = cov[0, 1] / sd.prod(), res.covariance[0, 1] / res.sd[:2].prod()
+    assert abs(rho_s - rho) < 4 * (1 - rho**2) / np.sqrt(ess.min()), (rho_s, rho)
+    # the blocks are independent a posteriori
+    assert np.all(np.abs(np.corrcoef(res.flat, rowvar=False)[:2, 2:]) < 4 / np.sqrt(ess.min()))
+    q = res.quantiles()
+    np.testing.assert_allclose(q[1, :2], mu, atol=float(4 * sd.max() / np.sqrt(ess.min())))
+    # log_density is −U(u) of eq. 1 at the draws
+    pset, _, _ = resolve_priors(_PRIORS, *_BOUNDS, 6)
+    U = jax.jit(jax.vmap(lambda u: potential_energy(_joint_residual, u, res.transform, pset, _Y)))
+    np.testing.assert_allclose(res.log_density[0, :5],
+                               -np.asarray(U(jnp.asarray(res.unconstrained[0, :5]))), rtol=1e-10)
+    # progress: one call per block, warmup then sampling, ending at the totals
+    phases = [(p, d, t) for p, d, t, _ in seen]
+    assert phases[0][0] == "warmup" and phases[-1] == ("sampling", 500, 500)
+    assert ("warmup", 300, 300) in phases
+    assert res.status()[0] == "ok", res.status()
+    # new data, same function and settings: no new trace of the residual
+    n = _TRACES["n"]
+    y2 = _Y + 1.0
+    res2 = _sample(y2, 2)
+    assert _TRACES["n"] - n <= 2  # the eager check of U at θ₀ only
+    mu2, _ = _exact(y2)
+    assert np.all(np.abs(res2.mean[:2] - mu2) < 4 * sd / np.sqrt(res2.ess_bulk[:2]))
+
+
+def test_prior_only_draws_follow_the_prior_through_every_transform(joint):
+    """θ[2:] have no data: their draws must follow the prior. Lognormal on (0, ∞)
+    (softplus map), loguniform on (1, 100) (logit), normal on (−∞, ∞) (affine),
+    half-normal on (−∞, 0) (upper softplus): a missing or wrong log-Jacobian shifts
+    these."""
+    res, _ = joint
+    assert res.transform.kinds == (0, 0, 1, 0, 3, 2)
+    x = res.flat[:, 2:]
+    ess = res.ess_bulk[2:]
+    checks = [  # (statistic of the draws, exact mean, exact SD)
+        (np.log(x[:, 0]), 1.0, 0.5),
+        (np.log(x[:, 1]), np.log(100) / 2, np.log(100) / np.sqrt(12)),
+        (x[:, 2], 3.0, 2.0),
+        (x[:, 3], -np.sqrt(2 / np.pi), np.sqrt(1 - 2 / np.pi)),
+    ]
+    for i, (stat, exact, sd) in enumerate(checks):
+        assert abs(stat.mean() - exact) < 4 * sd / np.sqrt(ess[i]), (i, stat.mean(), exact)
+        assert abs(stat.std() / sd - 1) < 4 * np.sqrt(0.5 / ess[i]) + 0.05, (i, stat.std(), sd)
+    assert np.all(x[:, 1] > 1) and np.all(x[:, 1] < 100) and np.all(x[:, 3] < 0)
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def test_draws_files_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    th = rng.normal(size=(3, 7, 2)) * np.array([1.0, 1e9])
+    ld = rng.normal(size=(3, 7))
+    dv = rng.random((3, 7)) < 0.2
+    names = ("z_trm[downstream]", "severity[0]")
+    write_draws(tmp_path, names, th, ld, dv)
+    with np.load(tmp_path / "draws.npz") as z:
+        assert sorted(z.files) == ["diverging", "log_density", "names", "theta"]
+        assert z["names"].tolist() == list(names) and z["diverging"].dtype == bool
+        np.testing.assert_array_equal(z["theta"], th)
+    head = (tmp_path / "draws.csv").read_text().splitlines()
+    assert head[0] == "chain,draw,z_trm[downstream],severity[0]" and len(head) == 1 + 21
+    assert head[1].startswith("0,0,") and head[-1].startswith("2,6,")
+    for f in ("draws.npz", "draws.csv"):
+        n2, t2 = read_draws(tmp_path / f)
+        assert n2 == names
+        np.testing.assert_array_equal(t2, th)
+    with pytest.raises(ValueError, match="do not match"):
+        write_draws(tmp_path, names[:1], th, ld, dv)
+    (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(ValueError, match="header"):
+        read_draws(tmp_path / "bad.csv")
