@@ -50,6 +50,7 @@ nav:
   - Virtual BPA: bpa.md
   - Searches on a cluster: cluster.md
   - Selection and inference: select_infer.md
+  - Bayesian calibration (NUTS): posterior.md
   - Conventions: conventions.md
   - Command line: cli.md
   - Output files: outputs.md

@@ -282,3 +282,47 @@ def test_draws_files_round_trip(tmp_path):
     (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
     with pytest.raises(ValueError, match="header"):
         read_draws(tmp_path / "bad.csv")
+
+
+# ----------------------------------------------------------------------------- physics (slow)
+
+
+@pytest.mark.slow
+def test_nuts_agrees_with_laplace_on_the_small_lesion_network():
+    """Severity of the first ring of the 9-vessel lesion model of `test_lesion_solver.py`
+    (Windkessel outlets, T/2048, one period from rest) from noisy mean, systolic and
+    diastolic MPA pressure: the posterior is near-Gaussian, so NUTS and the Laplace
+    approximation of `fit` (known σ) agree — means within 0.2 SD, SDs within 20 %."""
+    from test_lesion_solver import lesion_model
+
+    from cte_jax.case_model import mpa_mean_mmhg, with_lesion_values
+    from cte_jax.solver import SolverSettings, simulate
+    from cte_jax.treatment.inference import fit
+
+    m0 = lesion_model(severity=(0.8, 0.9))
+    settings = SolverSettings(steps_per_period=2048, samples_per_period=32, block_samples=16,
+                              fixed_periods=1)
+    sig = jnp.array([0.3, 0.5, 0.5])
+
+    def predict(theta):
+        m = with_lesion_values(m0, severity=jnp.stack([theta[0], jnp.asarray(0.9)]))
+        sol = simulate(m, settings=settings)
+        p = sol.p_mmhg()[:, 1, 0]
+        return jnp.stack([mpa_mean_mmhg(m, sol), jnp.max(p), jnp.min(p)])
+
+    def residual(theta, y):
+        return (predict(theta) - y) / sig
+
+    truth = 0.82
+    y = np.asarray(jax.jit(predict)(jnp.array([truth])))
+    y = jnp.asarray(y + np.asarray(sig) * np.random.default_rng(5).normal(size=3))
+    lap = fit(residual, np.array([0.75]), bounds=(0.0, 0.99), args=y, scale_covariance=False,
+              atol=1e-8)
+    assert lap.converged, lap.message
+    post = sample_posterior(residual, np.array([0.75]), bounds=(0.0, 0.99), args=y, chains=4,
+                            warmup=100, draws=150, seed=0, max_tree_depth=4)
+    print(post.summary(), lap.summary(), sep="\n")
+    assert post.divergences == 0 and post.rhat[0] < 1.05
+    sd_lap = lap.standard_errors[0]
+    assert abs(post.mean[0] - lap.theta[0]) < 0.2 * sd_lap, (post.mean, lap.theta, sd_lap)
+    assert abs(post.sd[0] / sd_lap - 1) < 0.2, (post.sd, sd_lap)

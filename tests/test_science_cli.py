@@ -242,3 +242,84 @@ def test_infer_recovers_known_parameters_within_uncertainty(small_case, tmp_path
     evals = [ln for ln in capsys.readouterr().err.splitlines() if ": evaluation " in ln]
     assert evals and ": evaluation 1 (at most" in evals[0]
     assert len(evals) >= fitj["steps"]
+
+
+# ------------------------------------------------------------------ infer --method nuts
+
+
+def test_infer_nuts_argument_errors_come_before_any_sampling(small_case, tmp_path):
+    """A bad prior, too few draws and an improper default prior are one-line errors
+    before any simulation (the last after the cheap case setup)."""
+    t = tmp_path / "t.json"
+    t.write_text(json.dumps({"targets": {"mpap": {"value": 30, "sigma": 1}}, "parameters": {
+        "severity[0]": {"prior": {"kind": "beta", "loc": 1}}}}))
+    with pytest.raises(CommandError, match="parameter 'severity\\[0\\]'.*prior kind 'beta'"):
+        infer_cmd.read_targets(t)
+    t.write_text(json.dumps({"targets": {"mpap": {"value": 30, "sigma": 1}}}))
+    with pytest.raises(CommandError, match="--draws must be ≥ 4"):
+        _main(infer_cmd, ["--method", "nuts", "--draws", "3", "--targets", str(t),
+                          "--params", "z_trm[other]"])
+    with pytest.raises(CommandError, match="z_trm\\[other\\]: a uniform prior on \\(0, inf\\) is "
+                       "improper"):
+        _main(infer_cmd, ["--method", "nuts", "--targets", str(t), "--params", "z_trm[other]",
+                          "--start", "rest"] + DT)
+    t.write_text(json.dumps({"targets": {"mpap": {"value": 30, "sigma": 1}}, "parameters": {
+        "severity[0]": {"prior": {"kind": "uniform", "lower": 0.9, "upper": 0.95}}}}))
+    with pytest.raises(CommandError, match="start 0.8 is not inside"):
+        _main(infer_cmd, ["--method", "nuts", "--targets", str(t), "--params", "severity[0]",
+                          "--start", "rest"] + DT)
+
+
+@pytest.mark.slow
+def test_infer_nuts_writes_the_draws_contract(small_case, tmp_path, capsys):
+    """`infer --method nuts` at tiny size on the small case: the files and their layout
+    (the contract `bpa --posterior` reads), the progress lines and the exit code of the
+    status rule. Targets from the model at a known severity, a normal prior."""
+    from cte_jax.sensitivity import SensitivityProblem, case_parameters
+    from cte_jax.treatment.posterior import read_draws
+
+    args = sens_cmd.argparse.Namespace(scenario="d", network=None, inflow=None, lesions=None,
+                                       convention=None, dt=0.85 / 8192, periods=2, samples=32)
+    cm, _, settings, info = sens_cmd.build_models(args, baseline=False)
+    ps = case_parameters(cm, ("severity",), steps_per_period=info["steps_per_period"])
+    idx = infer_cmd.select_parameters(ps, ["severity[0]"])
+    _, _, predictions = infer_cmd.make_fit_problem(SensitivityProblem(ps, settings), idx,
+                                                   {"mpap": (0.0, 1.0)})
+    pred = {k: float(v) for k, v in jax.jit(predictions)(jnp.asarray([0.78])).items()
+            if k in ("mpap", "p_sys", "p_dia")}
+    tfile = tmp_path / "targets.json"
+    tfile.write_text(json.dumps({
+        "targets": {k: {"value": v + 0.1, "sigma": 0.5} for k, v in pred.items()},
+        "parameters": {"severity[0]": {"prior": {"kind": "normal", "loc": 0.8, "scale": 0.05}}}}))
+    out = tmp_path / "post"
+    rc = _main(infer_cmd, ["--method", "nuts", "--scenario", "d", "--periods", "2", "--start",
+                           "rest", "--targets", str(tfile), "--params", "severity[0]",
+                           "--chains", "2", "--warmup", "15", "--draws", "10",
+                           "--max-tree-depth", "3", "--seed", "1", "--out", str(out)] + DT)
+    post = json.loads((out / "posterior.json").read_text())
+    assert rc == (1 if post["status"] == "failed" else 0)
+    assert post["method"] == "nuts" and post["parameters"] == ["severity[0]"]
+    assert post["settings"]["chains"] == 2 and post["settings"]["draws"] == 10
+    for k in ("rhat", "ess_bulk", "ess_tail", "divergences", "warmup_time_s", "sampling_time_s",
+              "status_rule", "priors"):
+        assert k in post, k
+    stem = "draws_failed" if post["status"] == "failed" else "draws"
+    with np.load(out / f"{stem}.npz") as z:
+        assert sorted(z.files) == ["diverging", "log_density", "names", "theta"]
+        assert z["names"].tolist() == ["severity[0]"]
+        assert z["theta"].shape == (2, 10, 1) and z["log_density"].shape == (2, 10)
+        assert z["diverging"].shape == (2, 10) and z["diverging"].dtype == bool
+        assert np.all((z["theta"] > 0) & (z["theta"] < 0.99))
+    names, th = read_draws(out / f"{stem}.csv")
+    assert names == ("severity[0]",) and th.shape == (2, 10, 1)
+    assert (out / f"{stem}.csv").read_text().splitlines()[0] == "chain,draw,severity[0]"
+    assert (out / "trace.png").stat().st_size > 0
+    if post["status"] != "failed":
+        assert not (out / "draws_failed.npz").exists() and (out / "pair.png").stat().st_size > 0
+        assert 0.6 < post["mean"][0] < 0.95 and len(post["q05"]) == 1
+        assert set(post["targets"]) == set(pred)
+    else:
+        assert not (out / "draws.npz").exists() and "mean" not in post
+    err = capsys.readouterr().err
+    assert "warmup 15/15 iterations (2 chains)" in err and "sampling 10/10 iterations" in err
+    assert "ETA" in err

@@ -1,9 +1,16 @@
-"""`cte-jax infer`: fit model parameters to measurements by bounded least squares.
+"""`cte-jax infer`: fit model parameters to measurements, or sample their posterior.
 
-[`fit`][cte_jax.treatment.inference.fit] (optimistix Levenberg–Marquardt on the
-unconstrained variables, forward-mode Jacobians through a fixed-period run) of the
-chosen parameters of a scenario model to the targets of a JSON file, with
-Gauss–Newton/Laplace uncertainty.
+`--method lm` (default): [`fit`][cte_jax.treatment.inference.fit] (optimistix
+Levenberg–Marquardt on the unconstrained variables, forward-mode Jacobians through a
+fixed-period run) of the chosen parameters of a scenario model to the targets of a
+JSON file, with Gauss–Newton/Laplace uncertainty.
+
+`--method nuts`: [`sample_posterior`][cte_jax.treatment.posterior.sample_posterior]
+(NumPyro's NUTS in the same unconstrained variables, `--chains` vmapped chains,
+`--warmup` adaptation and `--draws` kept iterations each) of the posterior
+p(θ | y) ∝ exp(−½‖(ŷ(θ) − y)/σ‖²) p(θ): the sigmas are the known measurement SDs
+of a Gaussian likelihood, the priors those of the `parameters` block (default
+uniform on the bounds, which must then be finite).
 
 **Targets file** (JSON):
 
@@ -17,7 +24,8 @@ Gauss–Newton/Laplace uncertainty.
     "p_mpa":        {"value": [ ...S numbers... ], "sigma": 1.5}
   },
   "parameters": {
-    "z_trm[downstream]": {"initial": 5e7, "lower": 1e6, "upper": 1e10}
+    "z_trm[downstream]": {"initial": 5e7, "lower": 1e6, "upper": 1e10},
+    "severity[0]": {"prior": {"kind": "normal", "loc": 0.8, "scale": 0.05}}
   }
 }
 ```
@@ -29,11 +37,24 @@ samples of the last period), `lpa_fraction` (mean LPA / (LPA + RPA) flow), `r_mp
 `ffr[i]`. `sigma` > 0 is the measurement standard deviation (a scalar or, for
 `p_mpa`, one per sample). The optional `parameters` block sets a starting value
 and bounds per fitted parameter (default: the scenario's value, and
-[`default_bounds`][cte_jax.sensitivity.default_bounds]).
+[`default_bounds`][cte_jax.sensitivity.default_bounds]), and, for `--method nuts`,
+a `prior` ([`Prior`][cte_jax.treatment.posterior.Prior]: `kind` `uniform` or
+`loguniform` with optional `lower`/`upper`, `normal` or `lognormal` with `loc` and
+`scale`; the lognormal's of ln θ).
 
-Writes `fit.csv` (estimate, standard error, 95 % interval, start, bounds),
+`lm` writes `fit.csv` (estimate, standard error, 95 % interval, start, bounds),
 `covariance.csv`, `fit.json` (the fit, the predictions and residuals per target)
-and `fit.png`.
+and `fit.png`. `nuts` writes `draws.npz` / `draws.csv` (the layout of
+[`cte_jax.treatment.posterior`][cte_jax.treatment.posterior]), `posterior.json`
+(mean, SD, 5/50/95 % quantiles, R̂, bulk/tail ESS, divergences, settings, times),
+`trace.png` and `pair.png`.
+
+**NUTS status and exit code.** ok: every R̂ ≤ 1.01, no divergence and every bulk
+and tail ESS ≥ 100; warn (exit 0, the reason printed and in `posterior.json`): R̂ ≤
+1.05 and at most 1 % of the draws divergent; failed (exit 1): anything worse, or a
+non-finite draw — the draws are then written as `draws_failed.npz` /
+`draws_failed.csv` for inspection, never as `draws.npz`, and no estimates are
+tabulated.
 """
 
 from __future__ import annotations
@@ -51,7 +72,8 @@ from ._progress import Progress, add_quiet_argument
 from .sensitivity import add_model_arguments, build_models, periodic_start
 
 NAME = "infer"
-HELP = "fit parameters (e.g. Z_trm and k3 per region, lesion severities) to measurements"
+HELP = ("fit parameters (e.g. Z_trm and k3 per region, lesion severities) to measurements, "
+        "or sample their posterior (--method nuts)")
 EXAMPLE = ("cte-jax infer --scenario d --targets examples/targets_case_d.json "
            "--params z_trm,k3_sa --periods 6 --out fit/")
 
@@ -80,6 +102,16 @@ def read_targets(path) -> tuple[dict, dict]:
     params = data.get("parameters", {}) or {}
     if not isinstance(params, dict):
         raise CommandError(f"{p}: 'parameters' must be an object")
+    for name, opt in params.items():
+        if not isinstance(opt, dict):
+            raise CommandError(f"{p}: parameter {name!r} must be an object")
+        if "prior" in opt:
+            from ..treatment.posterior import Prior
+
+            try:
+                opt["prior"] = Prior.from_dict(opt["prior"])
+            except ValueError as exc:
+                raise CommandError(f"{p}: parameter {name!r}: {exc}") from None
     return meas, params
 
 
@@ -98,11 +130,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", type=_names, required=True,
                    help="parameters to fit: groups (severity,k_perm,k_la,k_sa,k3_sa,z_trm,"
                    "radius) and/or names such as z_trm[downstream], severity[3]")
-    p.add_argument("--max-steps", type=positive_int, default=64, help="Levenberg–Marquardt steps (64)")
+    p.add_argument("--method", choices=("lm", "nuts"), default="lm",
+                   help="lm: Levenberg–Marquardt fit with Laplace uncertainty (default); nuts: "
+                   "posterior draws by NUTS (priors from the targets file)")
+    p.add_argument("--max-steps", type=positive_int, default=64,
+                   help="Levenberg–Marquardt steps (64; lm)")
     p.add_argument("--known-sigma", action="store_true",
                    help="trust the sigmas (s² = 1) instead of scaling the covariance by the "
-                   "residual variance")
-    add_out_argument(p, help="write fit.csv, covariance.csv, fit.json, fit.png")
+                   "residual variance (lm; nuts always takes the sigmas as known)")
+    p.add_argument("--chains", type=positive_int, default=4,
+                   help="NUTS chains, run vmapped as one computation (4; nuts)")
+    p.add_argument("--warmup", type=positive_int, default=500,
+                   help="NUTS warmup (adaptation) iterations per chain (500; nuts)")
+    p.add_argument("--draws", type=positive_int, default=500,
+                   help="NUTS kept draws per chain, ≥ 4 (500; nuts)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of NUTS (0; nuts)")
+    p.add_argument("--max-tree-depth", type=positive_int, default=10,
+                   help="NUTS tree depth limit: at most 2^depth − 1 leapfrog steps (each a "
+                   "forward-mode Jacobian of the runs) per draw (10; nuts)")
+    add_out_argument(p, help="write fit.csv, covariance.csv, fit.json, fit.png (lm) or "
+                     "draws.npz, draws.csv, posterior.json, trace.png, pair.png (nuts)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     add_quiet_argument(p)
 
@@ -161,6 +208,8 @@ def run(args: argparse.Namespace) -> int:
     )
     from ..treatment.inference import fit
 
+    if args.method == "nuts" and args.draws < 4:
+        raise CommandError(f"--draws must be ≥ 4 (R-hat splits each chain), got {args.draws}")
     meas, popts = read_targets(args.targets)
     for name in meas:
         if name not in TARGET_NAMES and not name.startswith("ffr["):
@@ -182,15 +231,13 @@ def run(args: argparse.Namespace) -> int:
         ps = case_parameters(cm, sorted(groups), steps_per_period=info["steps_per_period"])
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    prob = SensitivityProblem(ps, settings, initial=periodic_start(args, cm, settings, info,
-                                                                   prog))
     idx = select_parameters(ps, args.params)
     names = [ps.names[i] for i in idx]
     unknown = [k for k in popts if k not in names]
     if unknown:
         raise CommandError(f"the targets file sets parameters {unknown} that are not fitted "
                            f"({', '.join(names)})")
-    theta0, lo, hi = [], [], []
+    theta0, lo, hi, priors = [], [], [], []
     for i in idx:
         nm = ps.names[i]
         opt = popts.get(nm, {})
@@ -199,6 +246,13 @@ def run(args: argparse.Namespace) -> int:
         theta0.append(start)
         lo.append(float(opt.get("lower", dlo)))
         hi.append(float(opt.get("upper", dhi)))
+        priors.append(opt.get("prior"))
+    if args.method == "nuts":
+        _check_nuts(args, names, theta0, lo, hi, priors)
+    elif any(pr is not None for pr in priors):
+        prog.line("note: the priors of the targets file are used by --method nuts only")
+    prob = SensitivityProblem(ps, settings, initial=periodic_start(args, cm, settings, info,
+                                                                   prog))
     residual, targets, predictions = make_fit_problem(prob, idx, meas)
     import jax
 
@@ -211,6 +265,11 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"target {name!r} has shape {v.shape}, the model's "
                                f"{np.shape(pred0[name])} (--samples sets the waveform length)")
     t_build = time.perf_counter() - t0
+    if args.method == "nuts":
+        from ._posterior import run_nuts
+
+        return run_nuts(args, prog, info, names, theta0, lo, hi, priors, residual, targets,
+                        predict, meas, t_build)
     t1 = time.perf_counter()
     prog.stage("fit", f"fit: Levenberg–Marquardt over {len(idx)} parameters, at most "
                f"{args.max_steps} steps (each a forward-mode Jacobian of the runs) …")
@@ -257,6 +316,25 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(res.summary(names))
     return 0 if res.converged else 1
+
+
+def _check_nuts(args, names, theta0, lo, hi, priors) -> None:
+    """The cheap checks of `--method nuts`, before any simulation (CommandError)."""
+    from ..treatment.posterior import Prior, resolve_priors
+
+    for k, nm in enumerate(names):
+        pr = priors[k] or Prior()
+        try:
+            _, plo, phi = resolve_priors([pr], [lo[k]], [hi[k]], 1)
+        except ValueError as exc:
+            raise CommandError(f"parameter {nm}: {str(exc).replace('parameter 0: ', '')}") from None
+        if pr.kind == "uniform" and not (np.isfinite(plo[0]) and np.isfinite(phi[0])):
+            raise CommandError(f"parameter {nm}: a uniform prior on ({plo[0]:g}, {phi[0]:g}) is "
+                               "improper; give finite 'lower' and 'upper' or a 'prior' for it in "
+                               "the targets file's 'parameters' block")
+        if not plo[0] < theta0[k] < phi[0]:
+            raise CommandError(f"parameter {nm}: the start {theta0[k]:g} is not inside the "
+                               f"prior's range ({plo[0]:g}, {phi[0]:g}); set its 'initial'")
 
 
 def _figure(path, meas, pred) -> None:
