@@ -22,14 +22,17 @@ import cte_jax  # noqa: F401  (float64)
 from cte_jax.treatment.inference import BoundTransform
 from cte_jax.treatment.posterior import (
     Prior,
+    calibrate,
     ess_bulk,
     ess_tail,
     log_abs_det_jacobian,
     potential_energy,
+    rank_uniformity,
     read_draws,
     resolve_priors,
     rhat,
     sample_posterior,
+    sample_prior,
     write_draws,
 )
 
@@ -256,6 +259,56 @@ def test_prior_only_draws_follow_the_prior_through_every_transform(joint):
     assert np.all(x[:, 1] > 1) and np.all(x[:, 1] < 100) and np.all(x[:, 3] < 0)
 
 
+# ----------------------------------------------------------------------------- calibration
+
+
+def test_sample_prior_matches_the_truncated_laws():
+    pri = [Prior("normal", loc=1.0, scale=2.0), Prior("lognormal", loc=0.5, scale=0.4),
+           Prior("loguniform", 2.0, 50.0), Prior("uniform", -1.0, 3.0)]
+    lo, hi = [0.0, 1.0, 0.0, -5.0], [np.inf, 3.0, np.inf, 5.0]
+    x = sample_prior(pri, lo, hi, 40000, np.random.default_rng(0))
+    ref = [stats.truncnorm((0 - 1) / 2, np.inf, loc=1, scale=2),
+           stats.truncnorm((0 - 0.5) / 0.4, (np.log(3) - 0.5) / 0.4, loc=0.5, scale=0.4),
+           stats.uniform(np.log(2), np.log(50) - np.log(2)), stats.uniform(-1, 4)]
+    stat = [x[:, 0], np.log(x[:, 1]), np.log(x[:, 2]), x[:, 3]]
+    for i in range(4):
+        m, v = ref[i].stats()
+        assert abs(stat[i].mean() - m) < 4 * np.sqrt(v / x.shape[0]), i
+        assert abs(stat[i].var() / v - 1) < 0.05, i
+    assert x[:, 1].min() >= 1.0 and x[:, 1].max() <= 3.0 and x[:, 0].min() >= 0
+    with pytest.raises(ValueError, match="improper"):
+        sample_prior([Prior()], [0.0], [np.inf], 3, np.random.default_rng(0))
+
+
+def test_rank_uniformity_is_the_chi2_test():
+    ranks = np.array([[0, 99], [10, 99], [25, 50], [99, 3], [47, 48], [63, 70]])
+    c2, pv = rank_uniformity(ranks, 99, 5)
+    for j in range(2):
+        counts = np.bincount(ranks[:, j] // 20, minlength=5)
+        ref = stats.chisquare(counts)
+        assert c2[j] == pytest.approx(ref.statistic) and pv[j] == pytest.approx(ref.pvalue)
+    with pytest.raises(ValueError, match="divisible"):
+        rank_uniformity(ranks, 99, 7)
+
+
+def test_calibrate_ranks_the_truths_among_the_draws(joint):
+    """Three SBC data sets of the joint problem (the compiled sampler of the fixture):
+    θ* are the prior draws of the seed, ranks lie in 0…99 and all runs are usable."""
+    def simulate(theta, rng):
+        return jnp.asarray(_A @ theta[:2] + _SIG * rng.normal(size=_A.shape[0]))
+
+    seen = []
+    res = calibrate(_joint_residual, simulate, _PRIORS, bounds=_BOUNDS, datasets=3, seed=7,
+                    theta0=_START, chains=4, warmup=300, chain_draws=500,
+                    progress=lambda *a: seen.append(a))
+    truths = sample_prior(_PRIORS, *_BOUNDS, 3, np.random.default_rng(7))
+    np.testing.assert_array_equal(res.truths, truths)
+    assert res.ranks.shape == (3, 6) and res.ranks.min() >= 0 and res.ranks.max() <= 99
+    assert res.ok.all() and np.all(res.max_rhat < 1.05)
+    assert [d for d, _, _ in seen] == [1, 2, 3]
+    assert res.seconds[0] < 15  # no new compilation (the fixture's sampler)
+
+
 # ----------------------------------------------------------------------------- files
 
 
@@ -326,3 +379,25 @@ def test_nuts_agrees_with_laplace_on_the_small_lesion_network():
     sd_lap = lap.standard_errors[0]
     assert abs(post.mean[0] - lap.theta[0]) < 0.2 * sd_lap, (post.mean, lap.theta, sd_lap)
     assert abs(post.sd[0] / sd_lap - 1) < 0.2, (post.sd, sd_lap)
+
+
+@pytest.mark.slow
+def test_sbc_benchmark_runs_with_few_datasets(tmp_path, capsys):
+    """`benchmarks/sbc.py` end to end with 2 data sets per problem (both compile)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "sbc.py"
+    spec = importlib.util.spec_from_file_location("sbc_bench", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--datasets", "2", "--chains", "2", "--warmup", "50", "--chain-draws",
+                     "50", "--out", str(tmp_path), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "linear: 2 data sets" in out and "windkessel: 2 data sets" in out
+    import json
+
+    data = json.loads((tmp_path / "sbc.json").read_text())
+    assert [r["problem"] for r in data["results"]] == ["linear", "windkessel"]
+    assert np.asarray(data["results"][1]["ranks"]).shape == (2, 3)
+    assert (tmp_path / "sbc_linear.png").stat().st_size > 0

@@ -649,6 +649,159 @@ def sample_posterior(
     )  # fmt: skip
 
 
+# ----------------------------------------------------------------------------- calibration
+
+
+def sample_prior(priors: Sequence[Prior | None], lower: ArrayLike | None, upper: ArrayLike | None,
+                 n: int, rng: np.random.Generator) -> np.ndarray:
+    """n independent draws of θ from the priors restricted to the bounds, [n, p].
+
+    Exact inverse-CDF sampling of each truncated kind (host numpy/scipy): uniform and
+    loguniform on their range, normal and lognormal truncated to the bounds.
+
+    Raises:
+        ValueError: as [`resolve_priors`][cte_jax.treatment.posterior.resolve_priors], or
+            for an improper (unbounded uniform) prior.
+    """
+    from scipy.stats import norm
+
+    p = len(priors)
+    _, lo, hi = resolve_priors(priors, lower, upper, p)
+    out = np.empty((int(n), p))
+    for i, pr in enumerate(priors):
+        pr = pr or Prior()
+        v = rng.random(int(n))
+        if pr.kind in ("uniform", "loguniform"):
+            if not (np.isfinite(lo[i]) and np.isfinite(hi[i])):
+                raise ValueError(f"parameter {i}: cannot sample an improper uniform prior")
+            if pr.kind == "uniform":
+                out[:, i] = lo[i] + (hi[i] - lo[i]) * v
+            else:
+                out[:, i] = np.exp(np.log(lo[i]) + (np.log(hi[i]) - np.log(lo[i])) * v)
+        else:
+            log = pr.kind == "lognormal"
+            with np.errstate(divide="ignore"):
+                a = np.log(lo[i]) if log else lo[i]
+                b = np.log(hi[i]) if log else hi[i]
+            ca, cb = norm.cdf((a - pr.loc) / pr.scale), norm.cdf((b - pr.loc) / pr.scale)
+            x = pr.loc + pr.scale * norm.ppf(ca + (cb - ca) * v)
+            out[:, i] = np.exp(x) if log else x
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationResult:
+    """What [`calibrate`][cte_jax.treatment.posterior.calibrate] returns.
+
+    Attributes:
+        ranks: Rank of the true value among the L thinned draws, [datasets, p], in 0…L.
+        truths: The true θ of each data set, [datasets, p].
+        draws: Number L of thinned draws per data set.
+        ok: Whether each data set's run was not `failed` (failed runs are excluded from
+            the ranks' statistics, never counted as calibrated).
+        chi2: χ² of the rank histogram against uniform per parameter, [p].
+        p_value: Its p-value (df = bins − 1), [p].
+        bins: Histogram bins.
+        max_rhat: Largest R̂ of each data set, [datasets].
+        seconds: Wall time of each data set's sampling, [datasets].
+    """
+
+    ranks: np.ndarray
+    truths: np.ndarray
+    draws: int
+    ok: np.ndarray
+    chi2: np.ndarray
+    p_value: np.ndarray
+    bins: int
+    max_rhat: np.ndarray
+    seconds: np.ndarray
+
+
+def rank_uniformity(ranks: ArrayLike, draws: int, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """(χ², p-value) per column of ranks in 0…`draws` against the discrete uniform law,
+    in `bins` equal groups of rank values ((draws + 1) must be divisible by bins)."""
+    from scipy.stats import chi2 as chi2_dist
+
+    r = np.asarray(ranks, dtype=int)
+    if (draws + 1) % bins:
+        raise ValueError(f"draws + 1 = {draws + 1} must be divisible by bins = {bins}")
+    width = (draws + 1) // bins
+    counts = np.stack([np.bincount(r[:, j] // width, minlength=bins) for j in range(r.shape[1])])
+    expect = r.shape[0] / bins
+    c2 = ((counts - expect) ** 2 / expect).sum(axis=1)
+    return c2, chi2_dist.sf(c2, bins - 1)
+
+
+def calibrate(
+    residual_fn: ResidualFn,
+    simulate: Callable[[np.ndarray, np.random.Generator], Any],
+    priors: Sequence[Prior | None],
+    *,
+    bounds: tuple[ArrayLike | None, ArrayLike | None],
+    datasets: int,
+    draws: int = 99,
+    bins: int = 10,
+    seed: int = 0,
+    theta0: ArrayLike | None = None,
+    chain_draws: int = 100,
+    progress: Callable[[int, int, float], None] | None = None,
+    **sampler: Any,
+) -> CalibrationResult:
+    """Simulation-based calibration (Talts, Betancourt, Simpson, Vehtari & Gelman 2018).
+
+    For each data set: θ* from the prior ([`sample_prior`][cte_jax.treatment.posterior.sample_prior]),
+    data `simulate(θ*, rng)` (passed to `residual_fn` as `args`), posterior draws by
+    [`sample_posterior`][cte_jax.treatment.posterior.sample_posterior] (one compilation for
+    all data sets), thinned evenly to `draws` draws, and the rank of θ*_i among them.
+    With a correct sampler (and likelihood) the ranks are uniform on 0…`draws`.
+
+    Arguments:
+        residual_fn: r(θ, data).
+        simulate: (θ*, rng) → data.
+        priors: Prior per parameter (proper).
+        bounds: (lower, upper).
+        datasets: Number of data sets.
+        draws: Thinned draws L per data set (`sampler` must yield ≥ L draws).
+        bins: Histogram bins of the χ² test ((L + 1) divisible by bins).
+        seed: Seed of the θ*, the data and the samplers.
+        theta0: Centre of the chains' starts, the same for every data set (default: the
+            prior median, by 4001 prior draws).
+        chain_draws: Draws per chain of each run (chains × chain_draws ≥ `draws`).
+        progress: f(done, total, seconds of the last data set).
+        **sampler: Further keyword arguments of `sample_posterior` (chains, warmup, …).
+
+    Returns:
+        A [`CalibrationResult`][cte_jax.treatment.posterior.CalibrationResult].
+    """
+    rng = np.random.default_rng(int(seed))
+    truths = sample_prior(priors, bounds[0], bounds[1], int(datasets), rng)
+    if theta0 is None:
+        theta0 = np.median(sample_prior(priors, bounds[0], bounds[1], 4001, rng), axis=0)
+    ranks = np.zeros(truths.shape, dtype=int)
+    ok = np.zeros(int(datasets), bool)
+    mx = np.zeros(int(datasets))
+    secs = np.zeros(int(datasets))
+    for k, th in enumerate(truths):
+        data = simulate(th, rng)
+        t = time.perf_counter()
+        res = sample_posterior(residual_fn, theta0, bounds=bounds, priors=priors, args=data,
+                               draws=int(chain_draws), seed=int(seed) * 100003 + k, **sampler)
+        secs[k] = time.perf_counter() - t
+        flat = res.flat
+        if flat.shape[0] < draws:
+            raise ValueError(f"{flat.shape[0]} draws per data set cannot be thinned to {draws}")
+        pick = np.round(np.linspace(0, flat.shape[0] - 1, int(draws))).astype(int)
+        ranks[k] = np.sum(flat[pick] < th[None, :], axis=0)
+        ok[k] = res.status()[0] != "failed"
+        mx[k] = float(np.nanmax(res.rhat))
+        if progress is not None:
+            progress(k + 1, int(datasets), secs[k])
+    c2, pv = rank_uniformity(ranks[ok], int(draws), int(bins)) if ok.any() else (
+        np.full(truths.shape[1], np.nan), np.full(truths.shape[1], np.nan))
+    return CalibrationResult(ranks=ranks, truths=truths, draws=int(draws), ok=ok, chi2=c2,
+                             p_value=pv, bins=int(bins), max_rhat=mx, seconds=secs)
+
+
 # ----------------------------------------------------------------------------- files
 
 
@@ -718,6 +871,10 @@ def read_draws(path: str | Path) -> tuple[tuple[str, ...], np.ndarray]:
 
 __all__ = [
     "PRIOR_KINDS",
+    "CalibrationResult",
+    "calibrate",
+    "rank_uniformity",
+    "sample_prior",
     "PosteriorResult",
     "Prior",
     "PriorSet",
