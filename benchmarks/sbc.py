@@ -24,8 +24,8 @@ forward-mode Jacobian) costs ~1 s on the shared 2-core machine, ~10 minutes of N
 per data set, so 50 data sets would take over 8 hours.
 
 Usage:
-    python benchmarks/sbc.py [--problem linear|windkessel|both] [--datasets 100]
-        [--chains 2] [--warmup 200] [--chain-draws 100] [--seed 0] [--out DIR]
+    python benchmarks/sbc.py [--problem linear|windkessel|both] [--datasets 200]
+        [--chains 2] [--warmup 300] [--chain-draws 250] [--seed 0] [--out DIR]
 """
 
 from __future__ import annotations
@@ -110,21 +110,22 @@ def run(problem: str, datasets: int, chains: int, warmup: int, chain_draws: int,
         "chains": chains, "warmup": warmup, "chain_draws": chain_draws, "thinned_draws": 99,
         "bins": 10, "n_ok": int(res.ok.sum()), "chi2": res.chi2.tolist(),
         "p_value": res.p_value.tolist(), "max_rhat": float(res.max_rhat.max()),
-        "ranks": res.ranks.tolist(), "first_dataset_s": float(res.seconds[0]),
+        "ranks": res.ranks.tolist(), "ok": res.ok.tolist(), "first_dataset_s": float(res.seconds[0]),
         "later_dataset_s": float(np.mean(res.seconds[1:])) if datasets > 1 else None,
         "total_s": total,
     }  # fmt: skip
 
 
 def figure(path: Path, out: dict) -> None:
-    """Rank histograms with the 99 % band of a uniform histogram's bin counts."""
+    """Rank histograms (data sets whose run did not fail) with the 99 % band of a
+    uniform histogram's bin counts."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from scipy.stats import binom
 
-    ranks = np.asarray(out["ranks"])
+    ranks = np.asarray(out["ranks"])[np.asarray(out["ok"], bool)]
     n, p = ranks.shape
     b = out["bins"]
     lo, hi = binom.ppf([0.005, 0.995], n, 1 / b)
@@ -146,10 +147,10 @@ def figure(path: Path, out: dict) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problem", choices=("linear", "windkessel", "both"), default="both")
-    ap.add_argument("--datasets", type=int, default=100)
+    ap.add_argument("--datasets", type=int, default=200)
     ap.add_argument("--chains", type=int, default=2)
-    ap.add_argument("--warmup", type=int, default=200)
-    ap.add_argument("--chain-draws", type=int, default=100)
+    ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--chain-draws", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None, help="directory for sbc.json and figures")
     ap.add_argument("--quiet", action="store_true")
