@@ -248,8 +248,8 @@ def test_infer_recovers_known_parameters_within_uncertainty(small_case, tmp_path
 
 
 def test_infer_nuts_argument_errors_come_before_any_sampling(small_case, tmp_path):
-    """A bad prior, too few draws and an improper default prior are one-line errors
-    before any simulation (the last after the cheap case setup)."""
+    """A bad prior, too few draws, an improper default prior, a start outside the prior
+    are one-line errors before any simulation (the improper prior after the case setup)."""
     t = tmp_path / "t.json"
     t.write_text(json.dumps({"targets": {"mpap": {"value": 30, "sigma": 1}}, "parameters": {
         "severity[0]": {"prior": {"kind": "beta", "loc": 1}}}}))
@@ -263,11 +263,16 @@ def test_infer_nuts_argument_errors_come_before_any_sampling(small_case, tmp_pat
                        "improper"):
         _main(infer_cmd, ["--method", "nuts", "--targets", str(t), "--params", "z_trm[other]",
                           "--start", "rest"] + DT)
-    t.write_text(json.dumps({"targets": {"mpap": {"value": 30, "sigma": 1}}, "parameters": {
-        "severity[0]": {"prior": {"kind": "uniform", "lower": 0.9, "upper": 0.95}}}}))
-    with pytest.raises(CommandError, match="start 0.8 is not inside"):
-        _main(infer_cmd, ["--method", "nuts", "--targets", str(t), "--params", "severity[0]",
-                          "--start", "rest"] + DT)
+    # the same checks, directly (no case setup)
+    from cte_jax.treatment.posterior import Prior
+
+    ns = argparse.Namespace(draws=10)
+    with pytest.raises(CommandError, match="severity\\[0\\]: the start 0.8 is not inside"):
+        infer_cmd._check_nuts(ns, ["severity[0]"], [0.8], [0.0], [0.99], [Prior("uniform", 0.9, 0.95)])
+    with pytest.raises(CommandError, match="k3_sa\\[other\\]: a loguniform prior needs"):
+        infer_cmd._check_nuts(ns, ["k3_sa[other]"], [1e5], [0.0], [np.inf], [Prior("loguniform")])
+    infer_cmd._check_nuts(ns, ["z_trm[other]"], [1e9], [0.0], [np.inf],
+                          [Prior("lognormal", loc=20.0, scale=1.0)])  # proper: accepted
 
 
 @pytest.mark.slow
