@@ -233,9 +233,12 @@ def test_linear_gaussian_posterior_matches_the_conjugate_answer(joint):
     n = _TRACES["n"]
     y2 = _Y + 1.0
     res2 = _sample(y2, 2)
-    assert _TRACES["n"] - n <= 2  # the eager check of U at θ₀ only
+    assert _TRACES["n"] == n
     mu2, _ = _exact(y2)
     assert np.all(np.abs(res2.mean[:2] - mu2) < 4 * sd / np.sqrt(res2.ess_bulk[:2]))
+    # data that make the potential non-finite: a clear error after the (cached) init
+    with pytest.raises(ValueError, match="not finite at the start of chain"):
+        _sample(_Y.at[0].set(jnp.nan), 3)
 
 
 def test_prior_only_draws_follow_the_prior_through_every_transform(joint):

@@ -573,7 +573,7 @@ def sample_posterior(
 
     Raises:
         ValueError: for invalid settings, priors or bounds, θ₀ outside the bounds, or a
-            non-finite potential at θ₀.
+            non-finite potential at a chain's start.
     """
     th0 = np.asarray(theta0, dtype=np.float64)
     if th0.ndim != 1 or th0.size == 0:
@@ -593,9 +593,6 @@ def sample_posterior(
     transform = BoundTransform.from_bounds(lo, hi, th0)
     ctx = (transform, pset, args)
     u0 = transform.to_unconstrained(jnp.asarray(th0))
-    U0 = float(potential_energy(residual_fn, u0, transform, pset, args))
-    if not math.isfinite(U0):
-        raise ValueError("the potential (eq. 1) is not finite at theta0")
     block = int(block) if block is not None else max(1, min(int(warmup), max(10, warmup // 10)))
     init, run_block = _kernels(residual_fn, int(warmup), bool(dense_mass), float(target_accept),
                                int(max_tree_depth), block)
@@ -605,6 +602,11 @@ def sample_posterior(
     keys = jax.random.split(k_chain, int(chains))
     t0 = time.perf_counter()
     state = init(u0s, keys, ctx)
+    pe0 = np.asarray(state.potential_energy)
+    if not np.all(np.isfinite(pe0)):
+        bad = np.flatnonzero(~np.isfinite(pe0)).tolist()
+        raise ValueError(f"the potential (eq. 1) is not finite at the start of chain(s) {bad} "
+                         "(theta0 jittered by init_jitter in u): a failed run or bad data there")
     div_so_far = 0
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("z", "pe", "div", "acc", "steps")}
     times = {}
