@@ -348,7 +348,9 @@ def test_nuts_agrees_with_laplace_on_the_small_lesion_network():
     """Severity of the first ring of the 9-vessel lesion model of `test_lesion_solver.py`
     (Windkessel outlets, T/2048, one period from rest) from noisy mean, systolic and
     diastolic MPA pressure: the posterior is near-Gaussian, so NUTS and the Laplace
-    approximation of `fit` (known σ) agree — means within 0.2 SD, SDs within 20 %."""
+    approximation of `fit` (known σ) agree — means within 0.2 SD, SDs within 20 %.
+    Measured: 0.8077 ± 0.0092 against 0.8087 ± 0.0083 (0.13 SD, ratio 1.12); ~20 min
+    at load 7–8 on the shared 2-core machine."""
     from test_lesion_solver import lesion_model
 
     from cte_jax.case_model import mpa_mean_mmhg, with_lesion_values
