@@ -406,3 +406,49 @@ def test_sbc_benchmark_runs_with_few_datasets(tmp_path, capsys):
     assert [r["problem"] for r in data["results"]] == ["linear", "windkessel"]
     assert np.asarray(data["results"][1]["ranks"]).shape == (2, 3)
     assert (tmp_path / "sbc_linear.png").stat().st_size > 0
+
+
+def test_infer_nuts_outputs_of_a_converged_run(joint, tmp_path, capsys):
+    """The output stage of `infer --method nuts` (`commands._posterior.run_nuts`) on the
+    joint problem (the fixture's compiled sampler): status ok → exit 0, `draws.npz` /
+    `draws.csv` in the contract layout, `posterior.json` with the estimates, both
+    figures, one progress line per block."""
+    import argparse
+    import io
+    import json
+
+    from cte_jax.commands._posterior import run_nuts
+    from cte_jax.commands._progress import Progress
+
+    names = ["severity[0]", "z_trm[other]", "k3_sa[other]", "k3_sa[downstream]", "radius[3]",
+             "k2_la"]
+    args = argparse.Namespace(chains=4, warmup=300, draws=500, seed=1, max_tree_depth=10,
+                              out=str(tmp_path / "post"), overwrite=False, json=False)
+    stream = io.StringIO()
+    prog = Progress("infer", stream=stream, tty=False)
+
+    def predict(theta):
+        return {"mpap": jnp.asarray(_A) @ theta[:2]}
+
+    rc = run_nuts(args, prog, {"scenario": "test"}, names, list(_START), list(_BOUNDS[0]),
+                  list(_BOUNDS[1]), _PRIORS, _joint_residual, None, predict,
+                  {"mpap": (np.asarray(_Y), np.full(12, _SIG))}, 0.0, data=_Y)
+    assert rc == 0
+    out = tmp_path / "post"
+    post = json.loads((out / "posterior.json").read_text())
+    assert post["status"] == "ok" and post["parameters"] == names
+    with np.load(out / "draws.npz") as z:
+        assert z["names"].tolist() == names and z["theta"].shape == (4, 500, 6)
+        np.testing.assert_allclose(post["mean"], z["theta"].reshape(-1, 6).mean(axis=0))
+        np.testing.assert_allclose(post["q50"], np.median(z["theta"].reshape(-1, 6), axis=0))
+    mu, _ = _exact(_Y)
+    assert np.all(np.abs(np.asarray(post["mean"][:2]) - mu) < 4 * np.asarray(post["sd"][:2])
+                  / np.sqrt(np.asarray(post["ess_bulk"][:2])))
+    assert (out / "draws.csv").read_text().splitlines()[0] == "chain,draw," + ",".join(names)
+    assert not (out / "draws_failed.npz").exists()
+    assert (out / "trace.png").stat().st_size > 0 and (out / "pair.png").stat().st_size > 0
+    lines = stream.getvalue().splitlines()
+    assert sum("cte-jax infer: warmup " in ln for ln in lines) == 10
+    assert sum("cte-jax infer: sampling " in ln for ln in lines) == 17
+    assert "sampling 500/500 iterations (4 chains)" in lines[-1] and "ETA" in lines[-1]
+    assert "status: ok" in capsys.readouterr().out

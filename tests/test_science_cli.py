@@ -279,7 +279,11 @@ def test_infer_nuts_argument_errors_come_before_any_sampling(small_case, tmp_pat
 def test_infer_nuts_writes_the_draws_contract(small_case, tmp_path, capsys):
     """`infer --method nuts` at tiny size on the small case: the files and their layout
     (the contract `bpa --posterior` reads), the progress lines and the exit code of the
-    status rule. Targets from the model at a known severity, a normal prior."""
+    status rule. Targets from the model at a known severity, a normal prior. At this
+    size (2 chains x 10 draws) the status is whatever R-hat says, and the test checks
+    that branch (measured: failed, R-hat 1.20, exit 1, `draws_failed.*`; 8 min at load
+    6–7, 13 s per iteration of 2 chains at T/8192 x 2 periods). The ok branch's files
+    are checked on a cheap problem in `test_posterior.py`."""
     from cte_jax.sensitivity import SensitivityProblem, case_parameters
     from cte_jax.treatment.posterior import read_draws
 

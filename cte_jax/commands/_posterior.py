@@ -48,8 +48,12 @@ def _progress_lines(prog, chains: int, warmup: int, draws: int):
 
 
 def run_nuts(args, prog, info, names, theta0, lo, hi, priors, residual, targets, predict, meas,
-             t_build) -> int:
-    """Sample, write the run directory, print the summary; the exit code of the status rule."""
+             t_build, data=None) -> int:
+    """Sample, write the run directory, print the summary; the exit code of the status rule.
+
+    `residual(θ, data)` are the whitened residuals, `predict(θ)` the model's predictions
+    of the targets `meas` ({name: (value, sigma)}).
+    """
     import jax.numpy as jnp
 
     from ..treatment.posterior import sample_posterior, write_draws
@@ -59,7 +63,7 @@ def run_nuts(args, prog, info, names, theta0, lo, hi, priors, residual, targets,
                "Jacobian of the runs; the first block compiles) …")
     t1 = time.perf_counter()
     res = sample_posterior(
-        residual, np.asarray(theta0), bounds=(np.asarray(lo), np.asarray(hi)), priors=priors,
+        residual, np.asarray(theta0), bounds=(np.asarray(lo), np.asarray(hi)), priors=priors, args=data,
         chains=int(args.chains), warmup=int(args.warmup), draws=int(args.draws),
         seed=int(args.seed), names=names, max_tree_depth=int(args.max_tree_depth),
         progress=_progress_lines(prog, int(args.chains), int(args.warmup), int(args.draws)))
