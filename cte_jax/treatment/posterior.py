@@ -774,7 +774,13 @@ def calibrate(
 
     Returns:
         A [`CalibrationResult`][cte_jax.treatment.posterior.CalibrationResult].
+
+    Raises:
+        ValueError: if (draws + 1) is not divisible by bins, for an improper prior, or
+            when a run yields fewer than `draws` draws.
     """
+    if (int(draws) + 1) % int(bins):
+        raise ValueError(f"draws + 1 = {int(draws) + 1} must be divisible by bins = {bins}")
     rng = np.random.default_rng(int(seed))
     truths = sample_prior(priors, bounds[0], bounds[1], int(datasets), rng)
     if theta0 is None:
