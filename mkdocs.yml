@@ -52,6 +52,7 @@ nav:
   - Searches on a cluster: cluster.md
   - Selection and inference: select_infer.md
   - Global sensitivity (Sobol): gsa.md
+  - Bayesian calibration (NUTS): posterior.md
   - Conventions: conventions.md
   - Command line: cli.md
   - Output files: outputs.md
