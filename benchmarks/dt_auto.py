@@ -8,10 +8,12 @@ largest Courant numbers at each step (their ratio is the run margin the rule ass
 systolic and diastolic pressures with their differences.
 
     python benchmarks/dt_auto.py [--cases normotensive,a,b,c,d] [--shared ../shared]
+    python benchmarks/dt_auto.py --boileau-only
 
 The built-in network's scenarios always run; with the shared data, also the
 reference normotensive network (in the consistent convention, where auto is the
-default; colebank2021 keeps T/16384).
+default; colebank2021 keeps T/16384) and the Boileau et al. (2015) cases (RCR outlets:
+errors against the 3D solution at the test suite's step and at the automatic one).
 """
 
 from __future__ import annotations
@@ -64,7 +66,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="normotensive,a,b,c,d")
     ap.add_argument("--shared", default=str(Path(__file__).resolve().parents[1] / ".." / "shared"))
+    ap.add_argument("--boileau-only", action="store_true", help="only the Boileau cases")
     args = ap.parse_args()
+    if args.boileau_only:
+        _boileau(Path(args.shared) / "data" / "boileau2015")
+        return
     print(f"cte_jax {cte_jax.__version__}, {os.cpu_count()} CPUs, load {os.getloadavg()}, "
           f"RUN_MARGIN {RUN_MARGIN}")
     print(f"{'case':<26} {'n_auto':>6} {'rest':>6} {'run':>6} {'margin':>6} {'rest_n':>6} "
@@ -108,6 +114,39 @@ def main() -> None:
         _compare("reference normotensive", build_ref, cheap_ref)
     else:
         print(f"(reference network skipped: {ref} absent)")
+    _boileau(Path(args.shared) / "data" / "boileau2015")
+
+
+def _boileau(root: Path) -> None:
+    """The Boileau et al. (2015) cases (RCR outlets) at the test suite's step
+    (8 steps per 1-ms sample) and at the automatic one (a multiple of the samples per
+    period): relative RMS errors of P, Q, Δr against the 3D solution."""
+    if not root.is_dir():
+        print(f"(Boileau cases skipped: {root} absent)")
+        return
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    import test_solver_boileau as tb
+
+    print(f"\n{'Boileau case':<12} {'n_test':>7} {'n_auto':>7} {'CFL_test':>8} {'CFL_auto':>8} "
+          "rel. RMS vs 3D, test step → auto step (P, Q, Δr)")
+    for name in ("cca", "uta", "ibif"):
+        yaml_rel = tb.CASES["ibif_aorta" if name == "ibif" else name][0]
+        sol0, model, period, n = tb.run_case(yaml_rel)
+        n_auto = courant_steps(model, multiple=n)
+        block = next(b for b in (25, 20, 11, 5, 1) if n % b == 0)
+        settings = SolverSettings(steps_per_period=n_auto, samples_per_period=n,
+                                  block_samples=block, max_periods=40, tol_mmhg2=1e-4)
+        sol1 = simulate(model, settings=settings)
+        subs = ["ibif_aorta", "ibif_iliac"] if name == "ibif" else [name]
+        for sub in subs:
+            e0, e1 = tb.errors(sub, sol0, model, period, n), tb.errors(sub, sol1, model, period, n)
+            text = ", ".join(f"{k} {e0[k][0]:.4f} → {e1[k][0]:.4f}" for k in ("P", "Q", "dr"))
+            ok = int(sol0.status) == int(sol1.status) == 0 and bool(sol1.converged)
+            print(f"{sub:<12} {8 * n:>7} {n_auto:>7} {float(sol0.stats.max_cfl):8.3f} "
+                  f"{float(sol1.stats.max_cfl):8.3f} {text} {'ok' if ok else 'FAILED'}",
+                  flush=True)
 
 
 if __name__ == "__main__":

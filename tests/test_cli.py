@@ -136,3 +136,26 @@ def test_shipped_targets_file_is_read():
     meas, params = read_targets(Path(__file__).resolve().parents[1] / "examples" / "targets_case_d.json")
     assert set(meas) <= set(TARGET_NAMES) and params == {}
     assert all(float(sigma) > 0 for _, sigma in meas.values())
+
+
+def test_shipped_nuts_targets_file_has_proper_priors():
+    """`examples/targets_case_d_nuts.json` (docs/posterior.md's example) gives every
+    sampled parameter a proper prior: the sampler's own check accepts it."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from cte_jax.commands.infer import read_targets
+    from cte_jax.sensitivity import TARGET_NAMES, default_bounds
+    from cte_jax.treatment.posterior import Prior, resolve_priors
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "targets_case_d_nuts.json"
+    meas, params = read_targets(path)
+    assert set(meas) <= set(TARGET_NAMES)
+    names = ["z_trm[downstream]", "z_trm[other]", "k3_sa[downstream]", "k3_sa[other]"]
+    assert sorted(params) == sorted(names)
+    priors = [params[n]["prior"] for n in names]  # read_targets parses them
+    assert all(isinstance(p, Prior) for p in priors)
+    bounds = [default_bounds(n, 1.0) for n in names]
+    _, lo, hi = resolve_priors(priors, [b[0] for b in bounds], [b[1] for b in bounds], 4)
+    assert np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo > 0)

@@ -471,9 +471,10 @@ def test_rank_treatments_on_search_results(tmp_path, weights):
 
 
 def test_treatment_api_is_documented():
-    docs = (Path(__file__).resolve().parents[1] / "docs" / "bpa.md").read_text()
+    docs = "\n".join(p.read_text() for p in
+                     (Path(__file__).resolve().parents[1] / "docs").glob("*.md"))
     directives = set(re.findall(r"^::: ([\w.]+)", docs, flags=re.M))
-    modules = (tr.bpa, tr.combos, tr.search, tr.ranking)
+    modules = (tr.bpa, tr.combos, tr.search, tr.ranking, tr.uncertain)
     assert {m.__name__ for m in modules} <= directives
     for name in tr.__all__:
         homes = [m.__name__ for m in modules if name in m.__all__ or getattr(tr, name) is m]

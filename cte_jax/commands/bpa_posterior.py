@@ -151,8 +151,8 @@ def run(args: argparse.Namespace) -> int:
     from ..scenarios import build_case
     from ..treatment import combination_weights
     from ..treatment import uncertain as U
+    from ._common import resolve_steps, scenario_cfl_model
     from .bpa import _settings, _use_cpu_devices, _write_atomic, default_chunk
-    from .simulate import _steps
     from .sweep import _base
 
     t_start = time.perf_counter()
@@ -188,7 +188,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.chunk is None:
         args.chunk = default_chunk(jax.devices())
-    steps = _steps(args, inflow.period)
+    steps = resolve_steps(args, inflow.period, conv,
+                          scenario_cfl_model(args.scenario, base, lesions, inflow, conv), NAME)
     from ..treatment.search import planned_manifest
 
     settings_doc = {**_settings(args, steps, conv), "posterior": str(post.resolve()),
