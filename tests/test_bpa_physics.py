@@ -440,14 +440,14 @@ def test_bpa_figure_run_check_flags_a_failed_or_different_run(plan, pre):
 @pytest.mark.parametrize("network", ["builtin", "reference"])
 def test_single_equals_search_member_on_full_networks(request, network):
     """Built-in and reference networks, case d, as `cte-jax bpa --fixed-periods 2` builds
-    them (sweep._base, the KL baseline included), dt = T/16384 (T/8192 violates the CFL
-    condition in case d): 3 warm-started treatments single vs. batched (chunks of 2),
-    every metric and the status."""
+    them (sweep._base, the KL baseline included), at the command's step (`--dt auto`
+    for the consistent built-in network, T/16384 for the reference): 3 warm-started
+    treatments single vs. batched (chunks of 2), every metric and the status."""
     import argparse
 
     from cte_jax.case_model import scenario
     from cte_jax.commands import bpa as cmd
-    from cte_jax.commands.simulate import _steps
+    from cte_jax.commands._common import resolve_steps, scenario_cfl_model
     from cte_jax.commands.sweep import _base
 
     args = argparse.Namespace(network=None, inflow=None, lesions=None, convention=None,
@@ -456,7 +456,8 @@ def test_single_equals_search_member_on_full_networks(request, network):
         d = request.getfixturevalue("colebank_dir")
         args.network, args.inflow = str(d / "inputs" / "normotensive"), str(d / "inputs" / "QIN.dat")
     base, lesions, inflow, conv = _base(args)
-    steps = _steps(args, inflow.period)
+    steps = resolve_steps(args, inflow.period, conv,
+                          scenario_cfl_model("d", base, lesions, inflow, conv), "bpa")
     cm = scenario("d", base, lesions, inflow=inflow, steps_per_period=steps, convention=conv,
                   outlet_kind="fast")  # fmt: skip
     plan = bpa.make_plan(cm)
