@@ -8,7 +8,9 @@ checkout. The examples that read earlier outputs (`export run/`, `report
 runs/normotensive runs/stiff`) get them from the `simulate` example and from two
 built-in runs. A command must exit 0 and write the outputs its help names.
 
-Slow (minutes in all): the full-size examples are what a user runs; CI runs these.
+Slow (30 min in all at load 7): CI runs network, tree, simulate, export and bpa (the
+list in `.ci/run`); sweep, report, sensitivity, select, infer and gsa are run by
+`pytest -m slow`.
 """
 
 from __future__ import annotations
