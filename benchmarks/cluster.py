@@ -27,6 +27,7 @@ identity with `--cpu-devices 1 --chunk 1`).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -47,6 +48,11 @@ def main() -> None:
     ap.add_argument("--periods", type=int, default=1, help="fixed warm periods per treatment")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", metavar="FILE", help="also write the results here")
+    ap.add_argument("--no-pin", dest="pin_first", action="store_false",
+                    help="cold and warm runs with unpinned workers (default: pinned, as "
+                    "`--scheduler local:N` does)")
+    ap.add_argument("--compare-pinning", action="store_true",
+                    help="then a third, warm-cache run with the other choice")
     args = ap.parse_args()
 
     import jax
@@ -57,7 +63,7 @@ def main() -> None:
     from cte_jax.case_model import default_lesions, scenario
     from cte_jax.solver import SolverSettings
     from cte_jax.treatment import bpa, combination_weights, lesion_combinations, run_search
-    from cte_jax.treatment.cluster import DaskChunks, Recipe, WorkerSetup, open_client
+    from cte_jax.treatment.cluster import DaskChunks, Recipe, local_setup, open_client
 
     res: dict = {"machine": platform.processor() or platform.machine(),
                  "nproc": os.cpu_count(), "load_avg_start": os.getloadavg(),
@@ -87,10 +93,15 @@ def main() -> None:
         _log(json.dumps(res["in_process"]))
         recipe = Recipe(bpa.make_batch_metrics, (plan, settings), {"initial": pre.final_state})
         with open_client(f"local:{args.workers}") as client:
-            ex = DaskChunks(client, WorkerSetup(str(tmp / "cache")))
+            pinned = local_setup(f"local:{args.workers}", compile_cache=str(tmp / "cache"))
+            unpinned = dataclasses.replace(pinned, pin_cores=0)
+            ex = DaskChunks(client, pinned if args.pin_first else unpinned)
             ex.prepare(recipe)
-            for label in ("cold_cache", "warm_cache"):
-                if label == "warm_cache":
+            labels = ["cold_cache", "warm_cache"] + (["warm_cache_other"] if args.compare_pinning else [])
+            for label in labels:
+                if label == "warm_cache_other":
+                    ex.prepare(recipe, unpinned if args.pin_first else pinned)
+                if label != "cold_cache":
                     client.restart()  # fresh worker processes; the cache stays
                 ex.tasks = []
                 out = tmp / label
@@ -105,6 +116,7 @@ def main() -> None:
                 n_workers = len({t["pid"] for t in ok})
                 steady = wall - float(np.mean(starts)) if starts else wall
                 entry = {
+                    "pin_cores": ex.setup.pin_cores,
                     "wall_s": wall, "compute_s": compute, "workers_used": n_workers,
                     "startup_s": starts,
                     "treatments_per_s": len(w) / wall,

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import sys
 import time
@@ -265,7 +266,8 @@ def run(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         stack.push(opened.__exit__)
         # a worker is one thread: one JAX CPU device unless --cpu-devices says otherwise
-        setup = cluster.WorkerSetup(None, cpu_devices=args.cpu_devices or 1)
+        # (local:N: each worker pinned to its own cores, cluster.local_setup)
+        setup = cluster.local_setup(args.scheduler, cpu_devices=args.cpu_devices or 1)
         return _run(args, cluster.DaskChunks(client, setup))
 
 
@@ -462,7 +464,7 @@ def _prepare_workers(args, executor, out: Path, plan, settings, pre, perfusion) 
     cache.mkdir(parents=True, exist_ok=True)
     recipe = cluster.Recipe(bpa.make_batch_metrics, (plan, settings),
                             {"initial": pre.final_state, "perfusion": perfusion})
-    executor.prepare(recipe, cluster.WorkerSetup(str(cache), executor.setup.cpu_devices))
+    executor.prepare(recipe, dataclasses.replace(executor.setup, compile_cache=str(cache)))
 
 
 FIGURE_RUN_ATOL = 1e-6

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import sys
@@ -352,7 +353,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--scheduler {args.scheduler}: {exc}") from None
     with contextlib.ExitStack() as stack:
         stack.push(opened.__exit__)
-        setup = cluster.WorkerSetup(None, cpu_devices=args.cpu_devices or 1)
+        # (local:N: each worker pinned to its own cores, cluster.local_setup)
+        setup = cluster.local_setup(args.scheduler, cpu_devices=args.cpu_devices or 1)
         return _run(args, bounds, cluster.DaskChunks(client, setup))
 
 
@@ -553,7 +555,7 @@ def _prepare_workers(args, executor, out: Path, prob, design, idx, loop) -> None
     cache = Path(args.compile_cache).resolve() if args.compile_cache else out / ".jax-cache"
     cache.mkdir(parents=True, exist_ok=True)
     recipe = cluster.Recipe(gsa_metric_fn, (prob, design, tuple(int(i) for i in idx), loop))
-    executor.prepare(recipe, cluster.WorkerSetup(str(cache), executor.setup.cpu_devices))
+    executor.prepare(recipe, dataclasses.replace(executor.setup, compile_cache=str(cache)))
 
 
 def _figure(path: Path, res, note: str) -> None:

@@ -45,8 +45,8 @@ import numpy as np
 from .search import ChunkExecutor, ChunkProgram
 
 __all__ = [
-    "DaskChunks", "JaxSetupPlugin", "Recipe", "WorkerSetup", "configure_worker", "open_client",
-    "parse_scheduler", "probe", "run_chunk",
+    "DaskChunks", "JaxSetupPlugin", "Recipe", "WorkerSetup", "configure_worker", "local_setup",
+    "open_client", "parse_scheduler", "pin_worker", "probe", "run_chunk",
 ]  # fmt: skip
 
 
@@ -58,10 +58,20 @@ class WorkerSetup:
         compile_cache: Directory of JAX's persistent compilation cache (shared by all
             workers; on a cluster it must be on a filesystem every node sees), or None.
         cpu_devices: JAX CPU devices per worker process (ignored on GPU/TPU).
+        pin_cores: Cores per worker when the workers share one machine (`local:N`): worker
+            i is pinned to cores `[i·pin_cores, (i+1)·pin_cores)` of the ones the driver
+            may use, before its JAX starts; 0 (default, and for an existing scheduler):
+            no pinning. Why: an unpinned XLA CPU client sizes its thread pool to every
+            core of the machine, and a single-device program then passes each time step
+            between pool threads; two such processes on two cores turned those hand-offs
+            into ~7000 context switches per treatment and ~1.6× the CPU time of the
+            same member in one process (measured, benchmarks/README.md "run F"). Pinned,
+            XLA sizes the pool to the worker's own cores.
     """
 
     compile_cache: str | None = None
     cpu_devices: int = 1
+    pin_cores: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +92,42 @@ class Recipe:
 
 
 _CONFIGURED: dict[str, Any] = {}
+
+
+def local_setup(scheduler: str, cpu_devices: int = 1, compile_cache: str | None = None) -> WorkerSetup:
+    """The worker setup for `--scheduler`: for `local:N` with N no more than the cores
+    this process may use, each worker pinned to its own ⌊cores/N⌋ of them."""
+    kind, value = parse_scheduler(scheduler)
+    pin = 0
+    if kind == "local" and hasattr(os, "sched_getaffinity"):
+        cores = len(os.sched_getaffinity(0))
+        if int(value) <= cores:
+            pin = cores // int(value)
+    return WorkerSetup(compile_cache, cpu_devices=cpu_devices, pin_cores=pin)
+
+
+def pin_worker(setup: WorkerSetup, index: int) -> tuple[int, ...] | None:
+    """Pin every thread of this process to worker `index`'s block of `setup.pin_cores`
+    cores (of those the process may use); returns them, or None when not pinning.
+
+    Every existing thread is moved (Linux applies an affinity per thread, and the
+    worker's task thread, which starts JAX, already exists); threads started later
+    inherit it. Must run before JAX's CPU backend starts to size XLA's thread pool.
+    """
+    if setup.pin_cores <= 0 or not hasattr(os, "sched_setaffinity"):
+        return None
+    avail = sorted(os.sched_getaffinity(0))
+    blocks = max(len(avail) // setup.pin_cores, 1)
+    start = (int(index) % blocks) * setup.pin_cores
+    mine = set(avail[start:start + setup.pin_cores]) or set(avail)
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            os.sched_setaffinity(tid, mine)
+    return tuple(sorted(mine))
 
 
 def configure_worker(setup: WorkerSetup) -> None:
@@ -148,7 +194,7 @@ def probe(setup: WorkerSetup) -> dict[str, Any]:
 
     devs = jax.devices()
     return {"platform": devs[0].platform, "n_devices": len(devs), "jax": jax.__version__,
-            "pid": os.getpid()}  # fmt: skip
+            "pid": os.getpid(), "cores": _CONFIGURED.get("pinned")}  # fmt: skip
 
 
 try:  # the plugin must be a WorkerPlugin; Dask is optional
@@ -166,8 +212,19 @@ class JaxSetupPlugin(_PluginBase):  # type: ignore[misc,valid-type]
     def __init__(self, setup: WorkerSetup):
         self.worker_setup = setup
 
-    def setup(self, worker) -> None:  # noqa: ARG002 - the plugin signature
+    def setup(self, worker) -> None:
+        index = _worker_index(getattr(worker, "name", None))
+        if index is not None and "pinned" not in _CONFIGURED:
+            _CONFIGURED["pinned"] = pin_worker(self.worker_setup, index)
         configure_worker(self.worker_setup)
+
+
+def _worker_index(name: Any) -> int | None:
+    """A `LocalCluster` worker's number (its name), or None."""
+    try:
+        return int(name)
+    except (TypeError, ValueError):
+        return None
 
 
 def parse_scheduler(text: str) -> tuple[str, int | str]:
