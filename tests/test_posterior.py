@@ -75,6 +75,20 @@ def test_diagnostics_on_chains_with_known_answers():
         rhat(np.zeros((2, 3)))
 
 
+def test_ess_of_very_short_chains_keeps_stans_bound():
+    """2 chains × 4 draws (the shortest run `sample_posterior` allows; split halves of 2
+    draws): numpyro's autocorrelation sum gave ESS −4 (bulk) and −1.8e16 (tail) for
+    these antithetic chains and 16–22 for random ones; with Stan's bound
+    τ ≥ 1/log10(S) every ESS lies in (0, S·log10 S]."""
+    bound = 8 * np.log10(8)
+    anti = np.array([[0.0, 3.0, 1.0, 2.0], [3.0, 0.0, 2.0, 1.0]])
+    rng = np.random.default_rng(0)
+    for x in (anti, *(rng.normal(size=(2, 4)) for _ in range(5))):
+        for e in (float(ess_bulk(x)), float(ess_tail(x))):
+            assert 0 < e <= bound * (1 + 1e-12), e
+    assert float(ess_bulk(anti)) == pytest.approx(bound, rel=1e-12)
+
+
 # ----------------------------------------------------------------------------- pieces
 
 

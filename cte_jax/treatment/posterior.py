@@ -310,9 +310,15 @@ def _rhat_basic(x: np.ndarray) -> np.ndarray:
 def _ess_basic(x: np.ndarray) -> np.ndarray:
     from numpyro.diagnostics import effective_sample_size
 
-    var = x.reshape(x.shape[0] * x.shape[1], -1).var(axis=0).reshape(x.shape[2:])
+    n = x.shape[0] * x.shape[1]
+    var = x.reshape(n, -1).var(axis=0).reshape(x.shape[2:])
     with np.errstate(invalid="ignore", divide="ignore"):
         ess = np.asarray(effective_sample_size(x), dtype=np.float64)
+        # Stan's bound τ ≥ 1/log10(n), i.e. ESS ≤ n·log10(n): numpyro leaves it out, and
+        # for very short chains (4 draws: split halves of 2) its τ can be ≤ 0, i.e. a
+        # negative or infinite ESS
+        tau = np.maximum(n / ess, 1.0 / np.log10(n))
+        ess = n / tau
     return np.where(var > 0, ess, np.nan)
 
 
