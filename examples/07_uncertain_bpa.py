@@ -44,15 +44,17 @@
 # notebook stops with a message when it is absent), Δt = T/16384, 2 differentiated
 # periods from the nominal periodic state, 4 chains × (200 warmup + 300 draws), the top
 # 20 of the nominal C(20, 3) = 1140 treatments under 32 draws. **The full size has not
-# been run**: on the 2-core CPU a forward evaluation of the tree parameters costs about
-# a minute on a full network (the outlet trees are refitted inside every evaluation),
-# so the sampler alone would take days; see `docs/uncertain_example.md` for the
-# measured costs and the estimate.
+# been run**: measured on the 2-core CPU (reference network, one device), a forward
+# prediction of the tree parameters costs 46 s and a 1-chain gradient 98 s (the 114
+# outlet trees are refitted inside every evaluation), so the sampler alone would take
+# 7–16 days; `docs/uncertain_example.md` has the measured costs and the estimate
+# (`benchmarks/uncertain_example_cost.py`).
 #
 # Why not the built-in 197-vessel network at small size: measured on this machine, one
 # forward prediction of the `z_trm,k3_sa` groups there (one period at its Δt auto =
 # T/17408, the 100 outlet trees refitted) took 54 s, and the vmapped 2-chain gradient
-# did not return (a hang inside XLA, no CPU used, the known issue of docs/gsa.md).
+# did not return (a hang inside XLA, no CPU used for 15 min; the known issue of
+# docs/gsa.md).
 
 # %%
 import json
