@@ -53,6 +53,7 @@ nav:
   - Selection and inference: select_infer.md
   - Global sensitivity (Sobol): gsa.md
   - Bayesian calibration (NUTS): posterior.md
+  - "Worked example: calibrate, then rank under uncertainty": uncertain_example.md
   - Conventions: conventions.md
   - Command line: cli.md
   - Output files: outputs.md
