@@ -26,7 +26,8 @@ SKIP_MARKER = "CTE_JAX_EXAMPLE_SKIP:"
 
 def _run(path: Path, tmp_path: Path, **env_extra: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, CTE_JAX_EXAMPLE_SIZE="small", CTE_JAX_EXAMPLE_OUT=str(tmp_path),
-               MPLBACKEND="Agg", **env_extra)  # fmt: skip
+               MPLBACKEND="Agg")  # fmt: skip
+    env.update(env_extra)
     return subprocess.run([sys.executable, str(path)], env=env, capture_output=True,
                           text=True, timeout=1800, check=False, cwd=tmp_path)  # fmt: skip
 
@@ -56,7 +57,19 @@ def test_reproduction_notebook_stops_cleanly_without_data(tmp_path):
     assert not any(out.glob("colebank2021_*"))
 
 
-# About 6 min on the 2-core machine with another job running (NUTS 3 min of it: each
+def test_uncertain_notebook_stops_cleanly_without_data(tmp_path):
+    """07 at full size without the reference network: exit 0, the skip marker, no output."""
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = _run(UNCERTAIN, out, CTE_JAX_EXAMPLE_SIZE="full",
+                CTE_JAX_SHARED=str(tmp_path / "no_such_dir"))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert any(line.startswith(SKIP_MARKER) and "no_such_dir" in line
+               for line in proc.stdout.splitlines()), proc.stdout  # fmt: skip
+    assert not any(out.iterdir())
+
+
+# 5–6 min on the 2-core machine with another job running (NUTS 3 min of it: each
 # leapfrog step refits the outlet trees): over the 4 min of CI's slow list, so .ci/run
 # deselects it; run it with `pytest -m slow tests/test_examples.py -k uncertain`.
 @pytest.mark.slow
