@@ -10,7 +10,7 @@
 # %% [markdown]
 # # How sure is the best treatment? Calibrate, sample, rank under uncertainty
 #
-# A virtual BPA search ([notebook 03](../docs/bpa.md)) ranks the treatments of *one*
+# A virtual BPA search (notebook 03, docs/bpa.md) ranks the treatments of *one*
 # case-(d) model. A clinical team measures the patient only up to the errors of a
 # right-heart catheter, and the outlet-tree parameters of the model (the terminal
 # impedance Z_trm and the small-artery stiffness k3 of each region) are not measured
@@ -24,12 +24,12 @@
 # 2. **Calibration.** The posterior of Z_trm and k3 of both regions (the
 #    `z_trm,k3_sa` groups of `examples/targets_case_d_nuts.json`: trees downstream of a
 #    lesion and the others) by NUTS, through
-#    [`sample_posterior`](../docs/posterior.md) — the code path of
+#    `sample_posterior` (docs/posterior.md) — the code path of
 #    `cte-jax infer --method nuts` — with its diagnostics (R̂, bulk/tail ESS,
 #    divergences, trace and pair figures).
 # 3. **Ranking under uncertainty.** The top K treatments of the nominal ranking, each
 #    evaluated under S posterior draws in one batched search
-#    ([`cte_jax.treatment.uncertain`](../docs/uncertain_bpa.md), the code path of
+#    (`cte_jax.treatment.uncertain`, docs/uncertain_bpa.md; the code path of
 #    `cte-jax bpa --posterior`): P(best), P(top 3), median and 90 % interval of
 #    post-treatment mPAP, R_MPA and the treated lesions' FFR, and the ranking figure.
 #
