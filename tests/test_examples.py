@@ -69,7 +69,7 @@ def test_uncertain_notebook_stops_cleanly_without_data(tmp_path):
     assert not any(out.iterdir())
 
 
-# 5–6 min on the 2-core machine with another job running (NUTS 3 min of it: each
+# 4.5–6 min on the 2-core machine with another job running (NUTS 2.5–3 min: each
 # leapfrog step refits the outlet trees): over the 4 min of CI's slow list, so .ci/run
 # deselects it; run it with `pytest -m slow tests/test_examples.py -k uncertain`.
 @pytest.mark.slow
