@@ -245,3 +245,53 @@ def test_bpa_on_local_cluster_survives_a_killed_worker_and_an_interrupt(tmp_path
             assert all(np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f")
                        for k in a.files), f.name
     assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+
+
+@pytest.mark.slow  # a scheduler, a worker and two small searches: ≈ 1–2 min on 2 cores
+def test_bpa_on_a_separately_started_scheduler_equals_in_process(tmp_path):
+    """`--scheduler ADDRESS`: a `dask scheduler` and a `dask worker` started as their own
+    processes (as on a cluster); the search's CSV is the in-process one, byte for byte,
+    and the worker is not pinned (only `local:N` pins)."""
+    combos = tmp_path / "combos.csv"
+    combos.write_text(COMBOS)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]),
+                                                        os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-c", _SMALL.format(tests=str(Path(__file__).parent)), *BPA_ARGS,
+           "--combos", str(combos)]  # fmt: skip
+    ref = tmp_path / "ref"
+    subprocess.run([*cmd, "--out", str(ref)], check=True, capture_output=True, env=env)
+    sched_file = tmp_path / "scheduler.json"
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
+                               "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(sched_file)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+    try:
+        t0 = time.perf_counter()
+        while not sched_file.is_file() and time.perf_counter() - t0 < 120:
+            time.sleep(0.2)
+        address = json.loads(sched_file.read_text())["address"]
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+             "--nworkers", "1", "--no-dashboard"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))  # fmt: skip
+        out = tmp_path / "dask"
+        r = subprocess.run([*cmd, "--scheduler", address, "--out", str(out)],
+                           capture_output=True, text=True, env=env, timeout=600)  # fmt: skip
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert (out / "bpa_results.csv").read_bytes() == (ref / "bpa_results.csv").read_bytes()
+        stats = json.loads((out / "summary.json").read_text())["search"]
+        assert stats["executor"]["tasks"] == 8 and stats["chunks_failed"] == []
+        from distributed import Client
+
+        if hasattr(os, "sched_getaffinity"):
+            with Client(address, timeout=30) as client:
+                masks = list(client.run(lambda: sorted(os.sched_getaffinity(0))).values())
+            assert masks == [sorted(os.sched_getaffinity(0))]  # not pinned
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
