@@ -30,17 +30,22 @@ def test_local_setup_splits_the_cores_between_the_workers():
 _CHILD = """
 import json, os, threading, time
 from cte_jax.treatment.cluster import WorkerSetup, pin_worker
+avail = sorted(os.sched_getaffinity(0))
 started = threading.Event()
-t = threading.Thread(target=lambda: (started.set(), time.sleep(2)), daemon=True)
+t = threading.Thread(target=lambda: (started.set(), time.sleep(5)), daemon=True)
 t.start(); started.wait()                      # a thread that exists before the pinning
-got = pin_worker(WorkerSetup(pin_cores=1), {index})
-later = {{}}
-def probe():
-    later["mask"] = sorted(os.sched_getaffinity(0))
-u = threading.Thread(target=probe); u.start(); u.join()   # a thread started afterwards
-print(json.dumps({{"got": got, "main": sorted(os.sched_getaffinity(0)),
-                   "old_thread": sorted(os.sched_getaffinity(t.native_id)),
-                   "new_thread": later["mask"]}}))
+res = []
+for index in (0, 1, len(avail)):               # the index wraps around the blocks
+    got = pin_worker(WorkerSetup(pin_cores=1), index)
+    later = {}
+    u = threading.Thread(target=lambda: later.update(mask=sorted(os.sched_getaffinity(0))))
+    u.start(); u.join()                        # a thread started afterwards
+    res.append({"got": list(got), "main": sorted(os.sched_getaffinity(0)),
+                "old_thread": sorted(os.sched_getaffinity(t.native_id)),
+                "new_thread": later["mask"]})
+    for tid in os.listdir("/proc/self/task"):  # undo, for the next index
+        os.sched_setaffinity(int(tid), avail)
+print(json.dumps(res))
 """
 
 
@@ -48,10 +53,10 @@ print(json.dumps({{"got": got, "main": sorted(os.sched_getaffinity(0)),
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores")
 def test_pin_worker_moves_every_thread_of_the_process():
     avail = sorted(os.sched_getaffinity(0))
-    for index in (0, 1, len(avail)):  # the index wraps around the blocks
-        r = subprocess.run([sys.executable, "-c", _CHILD.format(index=index)],
-                           capture_output=True, text=True, check=True)  # fmt: skip
-        d = json.loads(r.stdout.strip().splitlines()[-1])
+    r = subprocess.run([sys.executable, "-c", _CHILD], capture_output=True, text=True,
+                       check=True)  # fmt: skip
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    for index, d in zip((0, 1, len(avail)), res, strict=True):
         want = [avail[index % len(avail)]]
         assert d["got"] == want and d["main"] == want
         assert d["old_thread"] == want and d["new_thread"] == want

@@ -24,6 +24,14 @@ def _gpu():
 
 gpu = _gpu()
 
+
+@pytest.fixture(autouse=True)
+def _no_device_probe(request, monkeypatch):
+    """The stand-in runs need no JAX device facts (a child process each); the slow
+    test of the real command keeps them."""
+    if "slow" not in request.keywords:
+        monkeypatch.setattr(gpu, "device_facts", lambda: {"platform": "cpu", "kind": "stand-in"})
+
 # A stand-in for `cte-jax bpa`: writes the files the benchmark reads; mPAP is a known
 # function of the lesions (+ 1e-9 on the CPU); a chunk above LIMIT "runs out of memory".
 FAKE = """
