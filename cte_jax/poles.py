@@ -394,6 +394,32 @@ def frequency_response(
     return direct + jnp.sum(terms, axis=1)
 
 
+@jax.custom_batching.custom_vmap
+def _qr(a: Float[Array, "M C"]) -> tuple[Float[Array, "M C"], Float[Array, "C C"]]:
+    """`jnp.linalg.qr`, one matrix per LAPACK call also under `vmap`.
+
+    jaxlib 0.10's batched LAPACK kernels (`lapack_dgeqrf_ffi`) fan a batch out over
+    XLA's CPU thread pool and block until it is done (`ParallelBatchMap`). Called from
+    inside a program that already occupies every pool thread — a search sharded over
+    the CPU devices, each refitting its outlet trees (the `z_trm`/`k3` groups of `gsa`,
+    `infer`, `bpa --outlet-mode recompute`) — nothing is left to run the fanned-out
+    work and the process hangs (reproduced: two CPU devices, batches of 50 QRs of
+    4000 × 30 in a loop; gdb shows both pool threads in `BlockingCounter::Wait`). A
+    batch of one runs inline, so the batching rule maps the matrices one by one (the
+    same LAPACK call per matrix: the same bits as the batched kernel).
+    """
+    q, r = jnp.linalg.qr(a)
+    return q, r
+
+
+@_qr.def_vmap
+def _qr_vmap(axis_size: int, in_batched: list[bool], a: Array):  # noqa: ARG001
+    (batched,) = in_batched
+    if not batched:
+        return _qr(a), (False, False)
+    return jax.lax.map(_qr, a), (True, True)
+
+
 def fit_residues(
     admittance: Complex[ArrayLike, " H"],
     poles: Complex[ArrayLike, " P"],
@@ -447,7 +473,7 @@ def fit_residues(
     # the percent level. The system stays linear in Y.
     n_col = mr.shape[1]
     aug = jnp.concatenate([mr / scale, _RIDGE * jnp.eye(n_col)], axis=0)
-    q, r = jnp.linalg.qr(aug)
+    q, r = _qr(jax.lax.stop_gradient(aug))
     q, r = jax.lax.stop_gradient(q[: mr.shape[0]]), jax.lax.stop_gradient(r)
     rhs_c = (y - y0) * w
     rhs = jnp.concatenate([jnp.real(rhs_c), jnp.imag(rhs_c)])
