@@ -156,12 +156,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunk", type=positive_int, default=None,
                    help="runs per batched chunk (default: one per device on the CPU, 8 per "
                    "device on an accelerator, as bpa)")
-    # one device by default: sharded over two CPU devices the batch of the tree groups
-    # (z_trm, k3_sa: a traced refit of the outlets) hung inside XLA (2026-12-22,
-    # built-in case d; issue 23's note), with one it runs
-    p.add_argument("--cpu-devices", type=int, default=1, metavar="N",
-                   help="split the CPU into N JAX devices (default 1; 0: one per core — "
-                   "known to hang with the z_trm/k3_sa groups, under investigation)")
+    p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
+                   help="split the CPU into N JAX devices (default 0: one per core, as bpa)")
     p.add_argument("--scheduler", metavar="local:N|ADDRESS", default=None,
                    help="run each chunk as a task on a Dask cluster (as bpa: local:N or a "
                    "scheduler address; needs pip install 'cte_jax[cluster]')")
