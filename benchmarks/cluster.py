@@ -93,7 +93,7 @@ def main() -> None:
         _log(json.dumps(res["in_process"]))
         recipe = Recipe(bpa.make_batch_metrics, (plan, settings), {"initial": pre.final_state})
         with open_client(f"local:{args.workers}") as client:
-            pinned = local_setup(f"local:{args.workers}", compile_cache=str(tmp / "cache"))
+            pinned = local_setup(f"local:{args.workers}", compile_cache=str(tmp / "cache"), pin=True)
             unpinned = dataclasses.replace(pinned, pin_cores=0)
             ex = DaskChunks(client, pinned if args.pin_first else unpinned)
             ex.prepare(recipe)

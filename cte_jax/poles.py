@@ -420,24 +420,6 @@ def _qr_vmap(axis_size: int, in_batched: list[bool], a: Array):  # noqa: ARG001
     return jax.lax.map(_qr, a), (True, True)
 
 
-@jax.custom_batching.custom_vmap
-def _tri_inv(r: Float[Array, "C C"]) -> Float[Array, "C C"]:
-    """R⁻¹ of an upper-triangular R (`solve_triangular(R, I)`), one LAPACK call per
-    matrix under `vmap`, for the reason of `_qr` (`lapack_dtrsm_ffi` fans out the same
-    way: the 2-chain NUTS gradient of the tree groups hung in it on one CPU device).
-    Not differentiated: its input is a `stop_gradient`ed R."""
-    eye = jnp.eye(r.shape[-1], dtype=r.dtype)
-    return jax.scipy.linalg.solve_triangular(r, eye, lower=False)
-
-
-@_tri_inv.def_vmap
-def _tri_inv_vmap(axis_size: int, in_batched: list[bool], r: Array):  # noqa: ARG001
-    (batched,) = in_batched
-    if not batched:
-        return _tri_inv(r), False
-    return jax.lax.map(_tri_inv, r), True
-
-
 def fit_residues(
     admittance: Complex[ArrayLike, " H"],
     poles: Complex[ArrayLike, " P"],
@@ -495,12 +477,7 @@ def fit_residues(
     q, r = jax.lax.stop_gradient(q[: mr.shape[0]]), jax.lax.stop_gradient(r)
     rhs_c = (y - y0) * w
     rhs = jnp.concatenate([jnp.real(rhs_c), jnp.imag(rhs_c)])
-    if isinstance(r, jax.core.Tracer):
-        # traced (a refit inside a batch): R⁻¹ once (mapped LAPACK, no tangents), then a
-        # product — no batched LAPACK call where the result is differentiated (below)
-        coef = _tri_inv(r) @ (q.T @ rhs) / scale
-    else:
-        coef = jax.scipy.linalg.solve_triangular(r, q.T @ rhs, lower=False) / scale
+    coef = jax.scipy.linalg.solve_triangular(r, q.T @ rhs, lower=False) / scale
     direct = y0 - dc_row @ coef
     return direct, _unpack(coef, n_real, n_poles)
 

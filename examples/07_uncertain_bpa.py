@@ -53,8 +53,8 @@
 # Why not the built-in 197-vessel network at small size: measured on this machine, one
 # forward prediction of the `z_trm,k3_sa` groups there (one period at its Δt auto =
 # T/17408, the 100 outlet trees refitted) took 54 s at load 4–5, and the vmapped 2-chain
-# gradient 52 s (after the fix of a hang inside XLA's LAPACK kernels, docs/gsa.md):
-# hundreds of those per chain are too many for a notebook's small size.
+# gradient hangs inside XLA's LAPACK kernels (docs/uncertain_example.md; 52 s per
+# evaluation with a fix not kept): too slow for a notebook's small size either way.
 
 # %%
 import json

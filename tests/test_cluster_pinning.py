@@ -19,10 +19,11 @@ linux = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU 
 @linux
 def test_local_setup_splits_the_cores_between_the_workers():
     cores = len(os.sched_getaffinity(0))
-    assert local_setup("local:1").pin_cores == cores
-    assert local_setup(f"local:{cores}").pin_cores == 1
-    assert local_setup(f"local:{cores + 1}").pin_cores == 0  # oversubscribed: no pinning
-    assert local_setup("tcp://10.0.0.1:8786").pin_cores == 0  # workers elsewhere
+    assert local_setup("local:1", pin=True).pin_cores == cores
+    assert local_setup(f"local:{cores}", pin=True).pin_cores == 1
+    assert local_setup(f"local:{cores + 1}", pin=True).pin_cores == 0  # oversubscribed: no pinning
+    assert local_setup("tcp://10.0.0.1:8786", pin=True).pin_cores == 0  # workers elsewhere
+    assert local_setup("local:1").pin_cores == 0  # off by default
     s = local_setup("local:1", cpu_devices=2, compile_cache="/c")
     assert (s.cpu_devices, s.compile_cache) == (2, "/c")
 
@@ -78,7 +79,7 @@ def test_local_cluster_workers_run_on_their_own_cores():
 
     avail = sorted(os.sched_getaffinity(0))
     with open_client("local:2") as client:
-        ex = DaskChunks(client, local_setup("local:2"))
+        ex = DaskChunks(client, local_setup("local:2", pin=True))
         masks = client.run(lambda: sorted(os.sched_getaffinity(0)))
         names = client.run(lambda dask_worker: dask_worker.name)
     per = len(avail) // 2

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cte_jax.poles import _qr, _tri_inv
+from cte_jax.poles import _qr
 
 # Without the batching rule (plain jnp.linalg.qr) this program hung on every try here
 # (2 CPU devices, 50 QRs of 2000 × 30 per device per iteration; killed after 60 s).
@@ -77,20 +77,3 @@ def test_fit_residues_differentiates_through_the_mapped_qr():
     assert g == pytest.approx((f(1.3 + h) - f(1.3 - h)) / (2 * h), rel=1e-6)
     gv = jax.vmap(jax.grad(f))(jnp.asarray([1.3, 0.7]))
     assert float(gv[0]) == pytest.approx(float(g), rel=1e-12)
-
-
-def test_triangular_inverse_under_vmap_and_the_traced_fit_agree_with_lapack():
-    from cte_jax.poles import fit_residues
-
-    r = jnp.triu(jnp.asarray(np.random.default_rng(2).random((4, 7, 7)))) + 3 * jnp.eye(7)
-    inv = jax.jit(jax.vmap(_tri_inv))(r)
-    ref = jax.scipy.linalg.solve_triangular(r, jnp.broadcast_to(jnp.eye(7), r.shape))
-    assert np.array_equal(np.asarray(inv), np.asarray(ref))  # one call per matrix: same bits
-    n = 64
-    poles = jnp.asarray([0.5, 0.8, 0.3 + 0.4j, 0.3 - 0.4j])
-    z = np.exp(2j * np.pi * np.arange(n // 2 + 1) / n)
-    y = jnp.asarray(1.0 / (1.0 - 0.6 / z) + 0.2)
-    d0, c0 = fit_residues(y, poles, n, n_real=2)  # eager: LAPACK's triangular solve
-    d1, c1 = jax.jit(lambda y: fit_residues(y, poles, n, n_real=2))(y)  # traced: R⁻¹ product
-    assert float(d1) == pytest.approx(float(d0), rel=1e-12)
-    assert np.allclose(np.asarray(c1), np.asarray(c0), rtol=1e-11, atol=1e-14)

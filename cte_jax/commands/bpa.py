@@ -110,6 +110,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "processes on this machine (one thread each), an address "
                    "(tcp://host:8786) uses a running scheduler whose workers import this "
                    "cte_jax; default: in this process. Needs pip install 'cte_jax[cluster]'")
+    p.add_argument("--pin-workers", action="store_true",
+                   help="with --scheduler local:N: run each worker on its own cores (measured "
+                   "1.7x faster per member on 2 cores; pinned workers compile for their cores "
+                   "and agree with the in-process search to round-off, ~1e-13, not bit for bit)")
     p.add_argument("--compile-cache", metavar="DIR", default=None,
                    help="with --scheduler: JAX's persistent compilation cache shared by the "
                    "workers, so a new or restarted worker does not compile again (default "
@@ -267,7 +271,8 @@ def run(args: argparse.Namespace) -> int:
         stack.push(opened.__exit__)
         # a worker is one thread: one JAX CPU device unless --cpu-devices says otherwise
         # (local:N: each worker pinned to its own cores, cluster.local_setup)
-        setup = cluster.local_setup(args.scheduler, cpu_devices=args.cpu_devices or 1)
+        setup = cluster.local_setup(args.scheduler, cpu_devices=args.cpu_devices or 1,
+                                    pin=args.pin_workers)
         return _run(args, cluster.DaskChunks(client, setup))
 
 

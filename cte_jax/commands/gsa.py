@@ -161,6 +161,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", metavar="local:N|ADDRESS", default=None,
                    help="run each chunk as a task on a Dask cluster (as bpa: local:N or a "
                    "scheduler address; needs pip install 'cte_jax[cluster]')")
+    p.add_argument("--pin-workers", action="store_true",
+                   help="with --scheduler local:N: run each worker on its own cores (measured "
+                   "1.7x faster per member on 2 cores; pinned workers compile for their cores "
+                   "and agree with the in-process search to round-off, ~1e-13, not bit for bit)")
     p.add_argument("--compile-cache", metavar="DIR", default=None,
                    help="with --scheduler: the workers' shared compilation cache (default "
                    "OUT/.jax-cache)")
@@ -350,7 +354,8 @@ def run(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         stack.push(opened.__exit__)
         # (local:N: each worker pinned to its own cores, cluster.local_setup)
-        setup = cluster.local_setup(args.scheduler, cpu_devices=args.cpu_devices or 1)
+        setup = cluster.local_setup(args.scheduler, cpu_devices=args.cpu_devices or 1,
+                                    pin=args.pin_workers)
         return _run(args, bounds, cluster.DaskChunks(client, setup))
 
 

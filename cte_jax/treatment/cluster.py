@@ -94,16 +94,23 @@ class Recipe:
 _CONFIGURED: dict[str, Any] = {}
 
 
-def local_setup(scheduler: str, cpu_devices: int = 1, compile_cache: str | None = None) -> WorkerSetup:
+def local_setup(
+    scheduler: str, cpu_devices: int = 1, compile_cache: str | None = None, *, pin: bool = False
+) -> WorkerSetup:
     """The worker setup for `--scheduler`: for `local:N` with N no more than the cores
-    this process may use, each worker pinned to its own ⌊cores/N⌋ of them."""
+    this process may use (and `pin`), each worker pinned to its own ⌊cores/N⌋ of them.
+
+    A pinned worker's XLA compiles for its own cores (it splits fewer loops over
+    threads), so its results agree with an unpinned in-process search to round-off
+    (≤ 3e-13 mmHg measured), not bit for bit; `pin=False` keeps bit-identity.
+    """
     kind, value = parse_scheduler(scheduler)
-    pin = 0
-    if kind == "local" and hasattr(os, "sched_getaffinity"):
+    cores_each = 0
+    if pin and kind == "local" and hasattr(os, "sched_getaffinity"):
         cores = len(os.sched_getaffinity(0))
         if int(value) <= cores:
-            pin = cores // int(value)
-    return WorkerSetup(compile_cache, cpu_devices=cpu_devices, pin_cores=pin)
+            cores_each = cores // int(value)
+    return WorkerSetup(compile_cache, cpu_devices=cpu_devices, pin_cores=cores_each)
 
 
 def pin_worker(setup: WorkerSetup, index: int) -> tuple[int, ...] | None:
