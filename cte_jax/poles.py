@@ -420,6 +420,49 @@ def _qr_vmap(axis_size: int, in_batched: list[bool], a: Array):  # noqa: ARG001
     return jax.lax.map(_qr, a), (True, True)
 
 
+@jax.custom_batching.custom_vmap
+def _solve_upper_call(r: Float[Array, "C C"], b: Float[Array, " C"]) -> Float[Array, " C"]:
+    """`solve_triangular(r, b, lower=False)`, one LAPACK call per system also under `vmap`.
+
+    The same fan-out deadlock as [`_qr`][cte_jax.poles._qr], in `lapack_dtrsm_ffi`: the
+    vmapped gradient of the NUTS potential of two chains over the `z_trm`/`k3` groups
+    hung there (gdb, 2026-12-22). Mapped, each system is the call the unbatched program
+    makes, so the batched and unbatched results are the same bits.
+    """
+    return jax.scipy.linalg.solve_triangular(r, b, lower=False)
+
+
+@_solve_upper_call.def_vmap
+def _solve_upper_vmap(axis_size: int, in_batched: list[bool], r: Array, b: Array):
+    r_b, b_b = in_batched
+    if not (r_b or b_b):
+        return _solve_upper_call(r, b), False
+    r = r if r_b else jnp.broadcast_to(r, (axis_size, *r.shape))
+    b = b if b_b else jnp.broadcast_to(b, (axis_size, *b.shape))
+    return jax.lax.map(lambda rb: _solve_upper_call(*rb), (r, b)), True
+
+
+@jax.custom_jvp
+def _solve_upper(r: Float[Array, "C C"], b: Float[Array, " C"]) -> Float[Array, " C"]:
+    """x = R⁻¹ b for upper-triangular R, differentiable under `jvp`, `grad` and `vmap`.
+
+    `custom_vmap` has no transpose rule, so the derivative is written out with R⁻¹
+    (C × C, from the same mapped solve): ẋ = R⁻¹ (ḃ − Ṙ x) — linear in the tangents,
+    hence reverse mode too. The value is the plain solve's, bit for bit.
+    """
+    return _solve_upper_call(r, b)
+
+
+@_solve_upper.defjvp
+def _solve_upper_jvp(primals, tangents):
+    r, b = primals
+    r_dot, b_dot = tangents
+    x = _solve_upper_call(r, b)
+    eye = jnp.eye(r.shape[-1], dtype=r.dtype)
+    r_inv = jax.vmap(_solve_upper_call, in_axes=(None, 1), out_axes=1)(r, eye)
+    return x, r_inv @ (b_dot - r_dot @ x)
+
+
 def fit_residues(
     admittance: Complex[ArrayLike, " H"],
     poles: Complex[ArrayLike, " P"],
@@ -477,7 +520,7 @@ def fit_residues(
     q, r = jax.lax.stop_gradient(q[: mr.shape[0]]), jax.lax.stop_gradient(r)
     rhs_c = (y - y0) * w
     rhs = jnp.concatenate([jnp.real(rhs_c), jnp.imag(rhs_c)])
-    coef = jax.scipy.linalg.solve_triangular(r, q.T @ rhs, lower=False) / scale
+    coef = _solve_upper(r, q.T @ rhs) / scale
     direct = y0 - dc_row @ coef
     return direct, _unpack(coef, n_real, n_poles)
 

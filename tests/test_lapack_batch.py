@@ -1,7 +1,9 @@
 """The outlet refit's QR under `vmap` inside a program on every CPU device (the gsa
 hang of 2026-12-22): jaxlib 0.10's batched LAPACK kernels fan out over XLA's thread
 pool and wait for it, which deadlocks when every pool thread runs such a program;
-`cte_jax.poles._qr` maps the matrices one LAPACK call each."""
+`cte_jax.poles._qr` maps the matrices one LAPACK call each, and
+`cte_jax.poles._solve_upper` does the same for the triangular solve (the 2-chain NUTS
+gradient hang, in `lapack_dtrsm_ffi`)."""
 
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cte_jax.poles import _qr
+from cte_jax.poles import _qr, _solve_upper
 
 # Without the batching rule (plain jnp.linalg.qr) this program hung on every try here
 # (2 CPU devices, 50 QRs of 2000 × 30 per device per iteration; killed after 60 s).
@@ -77,3 +79,66 @@ def test_fit_residues_differentiates_through_the_mapped_qr():
     assert g == pytest.approx((f(1.3 + h) - f(1.3 - h)) / (2 * h), rel=1e-6)
     gv = jax.vmap(jax.grad(f))(jnp.asarray([1.3, 0.7]))
     assert float(gv[0]) == pytest.approx(float(g), rel=1e-12)
+
+
+# The gradient hang's pattern: several independent vmapped triangular solves in one
+# program, batched again over chains, differentiated (the transpose is another solve).
+# With `jax.scipy.linalg.solve_triangular` in place of `_solve_upper` this program hung
+# on every try here (one CPU device, killed after 20 s); with it, it runs in ~5 s.
+_CHILD_TRSM = """
+import jax
+import numpy as np
+import jax.numpy as jnp
+import cte_jax  # noqa: F401
+from cte_jax.poles import _solve_upper
+def f(r, b):
+    out = 0.0
+    for k in range(8):
+        x = jax.vmap(jax.vmap(_solve_upper), in_axes=(None, 0))(r * (1 + 0.01 * k), b * k)
+        out = out + jnp.sum(jnp.sin(x))
+    return out
+g = jax.jit(jax.vmap(jax.grad(f, argnums=1), in_axes=(None, 0)))
+rng = np.random.default_rng(0)
+r = jnp.asarray(np.triu(rng.random((60, 30, 30))) + 5 * np.eye(30))
+b = jnp.asarray(rng.random((2, 2, 60, 30)))
+for i in range(2):
+    y = jax.block_until_ready(g(r, b + i))
+print("done", bool(np.isfinite(np.asarray(y)).all()))
+"""
+
+
+def test_vmapped_triangular_solve_gradients_do_not_hang():
+    try:
+        r = subprocess.run([sys.executable, "-c", _CHILD_TRSM], capture_output=True,
+                           text=True, timeout=120)  # fmt: skip
+    except subprocess.TimeoutExpired:
+        pytest.fail("the vmapped triangular-solve gradient hung (LAPACK fan-out deadlock)")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "done True"
+
+
+def test_solve_upper_equals_lapack_bit_for_bit_and_differentiates():
+    rng = np.random.default_rng(2)
+    r = jnp.asarray(np.triu(rng.random((4, 7, 7))) + 3 * np.eye(7))
+    b = jnp.asarray(rng.random((4, 7)))
+    ref = [jax.scipy.linalg.solve_triangular(r[i], b[i], lower=False) for i in range(4)]
+    ref = np.stack([np.asarray(x) for x in ref])
+    assert np.array_equal(np.asarray(jax.jit(_solve_upper)(r[1], b[1])), ref[1])
+    assert np.array_equal(np.asarray(jax.jit(jax.vmap(_solve_upper))(r, b)), ref)
+    both = jax.vmap(_solve_upper, in_axes=(None, 0))(r[0], b)  # only the right side batched
+    solo = [np.asarray(jax.scipy.linalg.solve_triangular(r[0], bi, lower=False)) for bi in b]
+    assert np.array_equal(np.asarray(both), np.stack(solo))
+    assert np.allclose(np.asarray(r[2] @ ref[2]), np.asarray(b[2]), atol=1e-13)
+
+    # Derivatives in both arguments, forward and reverse, against central differences.
+    w = jnp.asarray(rng.random(7))
+
+    def f(s):
+        return w @ _solve_upper(r[0] + s * jnp.triu(r[1]), b[0] * (1 + s))
+
+    h = 1e-6
+    fd = (f(h) - f(-h)) / (2 * h)
+    assert float(jax.grad(f)(0.0)) == pytest.approx(float(fd), rel=1e-6)
+    assert float(jax.jvp(f, (0.0,), (1.0,))[1]) == pytest.approx(float(fd), rel=1e-6)
+    gv = jax.vmap(jax.grad(f))(jnp.asarray([0.0, 0.0]))
+    assert float(gv[1]) == pytest.approx(float(jax.grad(f)(0.0)), rel=1e-12)
