@@ -605,16 +605,34 @@ class SensitivityProblem:
         """Outputs at θ (traceable; differentiable)."""
         return self.run(theta)[0]
 
+    def auto_mode(self) -> Literal["rev", "fwd"]:
+        """`fwd` when there are no more parameters than outputs (one tangent per
+        parameter), else `rev` (one cotangent per output, and a checkpointed tape).
+        Measured on the reference network, case d, 20 lesion parameters × 23 outputs,
+        2 periods: forward mode 127 s for the whole command against 185 s reverse
+        (benchmarks/README.md)."""
+        return "fwd" if self.parameters.size <= len(self.output_names) else "rev"
+
     def jacobian(
-        self, theta: Float[ArrayLike, " p"] | None = None, *, mode: Literal["rev", "fwd"] = "rev"
+        self,
+        theta: Float[ArrayLike, " p"] | None = None,
+        *,
+        mode: Literal["rev", "fwd", "auto"] = "rev",
     ) -> SensitivityResult:
         """Outputs and ∂y/∂θ at θ (default θ⁰), by reverse or forward mode.
+
+        Arguments:
+            theta: Point (default θ⁰).
+            mode: `rev` (`jax.jacrev`, checkpointed), `fwd` (`jax.jacfwd`) or `auto`
+                ([`auto_mode`][cte_jax.sensitivity.SensitivityProblem.auto_mode]).
 
         Raises:
             ValueError: for an unknown mode.
         """
-        if mode not in ("rev", "fwd"):
-            raise ValueError(f"mode must be 'rev' or 'fwd', got {mode!r}")
+        if mode not in ("rev", "fwd", "auto"):
+            raise ValueError(f"mode must be 'rev', 'fwd' or 'auto', got {mode!r}")
+        if mode == "auto":
+            mode = self.auto_mode()
         th = jnp.asarray(self.parameters.theta0 if theta is None else theta, dtype=jnp.float64)
         t0 = time.perf_counter()
 
@@ -622,8 +640,8 @@ class SensitivityProblem:
             y, sol = self.run(t)
             return y, (y, sol.status, sol.periods, sol.stats.last_sse_mmhg2)
 
-        jac = jax.jacrev if mode == "rev" else jax.jacfwd
-        compiled = eqx.filter_jit(jac(f, has_aux=True)).lower(th).compile()
+        program = (jax.jacrev if mode == "rev" else jax.jacfwd)(f, has_aux=True)
+        compiled = eqx.filter_jit(program).lower(th).compile()
         # The compiler's freed heap would otherwise stay resident under the run's tape.
         release_host_memory()
         J, (y, status, periods, sse) = jax.block_until_ready(compiled(th))
@@ -638,6 +656,64 @@ class SensitivityProblem:
             status=Status(int(status)).name.lower(), periods=int(periods),
             last_sse_mmhg2=float(sse), wall_time_s=t,
         )  # fmt: skip
+
+    def truncation(
+        self,
+        theta: ArrayLike | None = None,
+        *,
+        direction: ArrayLike | None = None,
+        extra_periods: int = 1,
+    ) -> dict[str, Any]:
+        """The periodic-state truncation of ∂y/∂θ, measured along one direction.
+
+        The Jacobian here is that of the N-period map from a fixed start; the derivative
+        of the periodic state is its limit N → ∞, approached like the period loop's
+        transient (geometrically). This compares d_N = J_N v with d_{N+k} = J_{N+k} v,
+        two forward-mode products with one tangent each (about 2(2N + k) periods of
+        work, against ~3N per output of the reverse-mode Jacobian), per output:
+        |d_N − d_{N+k}| / |d_{N+k}| — the relative error of J_N along v to first order
+        (for a contraction ρ per period the remaining error is ~1/(1 − ρ) times it).
+
+        Arguments:
+            theta: Point (default θ⁰).
+            direction: v (default θ itself: every parameter moved by the same
+                fraction, so v is dimensionally meaningful; ones where θ = 0).
+            extra_periods: k ≥ 1.
+
+        Returns:
+            `{"periods": N, "extra_periods": k, "direction": …, "relative": {output:
+            value}, "max_relative": …}` (NaN for an output that does not move along v).
+
+        Raises:
+            ValueError: for k < 1 or a direction of the wrong shape.
+        """
+        if int(extra_periods) < 1:
+            raise ValueError(f"extra_periods must be ≥ 1, got {extra_periods}")
+        th = jnp.asarray(self.parameters.theta0 if theta is None else theta, dtype=jnp.float64)
+        if direction is None:
+            v = jnp.where(th != 0, th, 1.0)
+            label = "theta (every parameter by the same fraction)"
+        else:
+            v = jnp.asarray(direction, dtype=jnp.float64)
+            label = "given"
+            if v.shape != th.shape:
+                raise ValueError(f"direction must have shape {th.shape}, got {v.shape}")
+        n = int(self.settings.fixed_periods)
+        longer = dataclasses.replace(
+            self, settings=self.settings.replace(fixed_periods=n + int(extra_periods)))
+
+        def along(problem):
+            return jax.jit(lambda t, d: jax.jvp(problem.outputs, (t,), (d,))[1])(th, v)
+
+        d_n = np.asarray(along(self))
+        d_k = np.asarray(along(longer))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rel = np.where(d_k != 0, np.abs(d_n - d_k) / np.abs(d_k), np.nan)
+        return {
+            "periods": n, "extra_periods": int(extra_periods), "direction": label,
+            "relative": dict(zip(self.output_names, rel.tolist())),
+            "max_relative": float(np.nanmax(rel)) if np.isfinite(rel).any() else float("nan"),
+        }  # fmt: skip
 
     def periodic_gap(self, extra_periods: int = 2, theta: ArrayLike | None = None) -> float:
         """max |J_N − J_{N+extra}| / max |J_{N+extra}|: the periodic-state truncation."""

@@ -52,9 +52,9 @@
 #
 # Why not the built-in 197-vessel network at small size: measured on this machine, one
 # forward prediction of the `z_trm,k3_sa` groups there (one period at its Δt auto =
-# T/17408, the 100 outlet trees refitted) took 54 s at load 4–5, and the vmapped 2-chain
-# gradient hangs inside XLA's LAPACK kernels (docs/uncertain_example.md; 52 s per
-# evaluation with a fix not kept): too slow for a notebook's small size either way.
+# T/17408, the 100 outlet trees refitted) took 54 s at load 4–5, and a 2-chain
+# leapfrog step (its forward-mode Jacobian) ~70 s (docs/uncertain_example.md): too
+# slow for a notebook's small size.
 
 # %%
 import json

@@ -124,10 +124,13 @@ def test_sensitivity_from_the_periodic_state_matches_differences_of_converged_ru
 
     out = tmp_path / "sens"
     rc = _main(sens_cmd, ["--scenario", "d", "--params", "severity,k_perm", "--no-kl",
-                          "--out", str(out)] + DT)
+                          "--check-truncation", "--out", str(out)] + DT)
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["start"] == "periodic" and summary["fixed_periods"] == 2
+    # the reported truncation is of the order of the agreement checked below
+    assert summary["truncation"]["periods"] == 2
+    assert 0 < summary["truncation"]["max_relative"] < 5e-3
     assert "moves with severity" in summary["ring_length"]
     rows = list(csv.DictReader((out / "sensitivity.csv").open()))
     jac = {(r["output"], r["parameter"]): float(r["derivative"]) for r in rows}

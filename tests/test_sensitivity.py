@@ -149,6 +149,17 @@ def test_parameter_set_errors_and_normalisation():
     ps = S.parameter_set(model, ("severity",))
     with pytest.raises(ValueError, match="fixed_periods"):
         S.SensitivityProblem(ps, SET.replace(fixed_periods=None))
+    prob = S.SensitivityProblem(ps, SET)
+    # auto: forward mode while the parameters do not outnumber the outputs
+    assert ps.size == 2 and len(prob.output_names) == 4 and prob.auto_mode() == "fwd"
+    radii = S.SensitivityProblem(S.parameter_set(model, ("radius",)), SET)
+    assert radii.parameters.size == 9 and radii.auto_mode() == "rev"
+    with pytest.raises(ValueError, match="mode must be"):
+        prob.jacobian(mode="adjoint")
+    with pytest.raises(ValueError, match="extra_periods"):
+        prob.truncation(extra_periods=0)
+    with pytest.raises(ValueError, match="direction must have shape"):
+        prob.truncation(direction=[1.0, 2.0, 3.0])
     # θ → model: the severities land in the rings, the ring lengths follow the rule
     m = ps.to_model(jnp.array([0.5, 0.7]))
     np.testing.assert_allclose(np.asarray(m.rings.severity), [0.5, 0.7])
@@ -156,3 +167,32 @@ def test_parameter_set_errors_and_normalisation():
                                0.25 * np.array([0.5, 0.7]) * np.asarray(m.rings.vessel_length))
     s = S.normalised_sensitivity([[2.0, 1.0], [3.0, 0.0]], [0.5, 4.0], [4.0, 0.0])
     np.testing.assert_allclose(s, [[0.25, 1.0], [0.0, 0.0]])
+
+
+@pytest.mark.slow  # ~2.5 min: a periodic start and four forward-mode programs
+def test_truncation_estimate_tracks_the_error_against_many_periods():
+    """`truncation` (J_N v vs J_(N+1) v) estimates the error of J_N v against the
+    periodic state's derivative, here J_8 v from the same periodic start (measured on
+    this network: N = 1 off by 12.9 % with the estimate 12.6 %; N = 2 by 0.28 %, 0.27 %)."""
+    model = lesion_model()
+    ps = S.parameter_set(model, ("severity", "k_perm"), wall=_wall(model))
+    st = SET.replace(samples_per_period=32)
+    start = simulate(model, settings=st.replace(fixed_periods=None, anderson=2))
+    th = jnp.asarray(ps.theta0)
+
+    def along(n):
+        prob = S.SensitivityProblem(ps, st.replace(fixed_periods=n), initial=start.final_state)
+        return prob, np.asarray(jax.jvp(prob.outputs, (th,), (th,))[1])
+
+    prob2, d2 = along(2)
+    _, d3 = along(3)
+    _, d8 = along(8)
+    tr = prob2.truncation()
+    assert tr["periods"] == 2 and tr["extra_periods"] == 1
+    est = np.array([tr["relative"][k] for k in prob2.output_names])
+    np.testing.assert_allclose(est, np.abs(d2 - d3) / np.abs(d3), rtol=1e-8)
+    true = np.abs(d2 - d8) / np.abs(d8)
+    # the mPAP derivative of two periods is truncated (≈ 3e-3): the estimate sees it
+    assert 1e-4 < true[0] < 1e-2
+    assert 0.5 * true[0] <= est[0] <= 2.0 * true[0]
+    assert tr["max_relative"] == pytest.approx(float(np.nanmax(est)))

@@ -80,11 +80,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", type=_groups, default=("severity", "k_perm"),
                    help="parameter groups, comma separated, from severity,k_perm,k_la,k_sa,"
                    "k3_sa,z_trm,radius (default severity,k_perm: every lesion)")
-    p.add_argument("--mode", choices=("rev", "fwd"), default="rev",
-                   help="reverse (one sweep per output, default) or forward mode (one "
-                   "per parameter)")
+    p.add_argument("--mode", choices=("auto", "rev", "fwd"), default="auto",
+                   help="reverse (one sweep per output) or forward mode (one tangent per "
+                   "parameter); auto (default): forward when there are no more parameters "
+                   "than outputs")
     p.add_argument("--no-kl", action="store_true",
                    help="skip the KL output (saves the normotensive baseline run)")
+    p.add_argument("--check-truncation", action="store_true",
+                   help="also measure how far the N-period derivative is from the periodic "
+                   "state's: J_N v against J_(N+1) v along v = θ (two forward-mode runs; "
+                   "summary.json 'truncation')")
     add_out_argument(p, help="write sensitivity.csv, jacobian.csv, normalised.csv, "
                      "summary.json, sensitivity.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
@@ -204,7 +209,6 @@ def run(args: argparse.Namespace) -> int:
     """Execute the command."""
     check_out_args(args)
     from ..sensitivity import SensitivityProblem, case_parameters
-
     t0 = time.perf_counter()
     prog = Progress(NAME, quiet=args.quiet)
     prog.stage("setup", f"setup: case {args.scenario} and its parameters "
@@ -214,13 +218,21 @@ def run(args: argparse.Namespace) -> int:
     prob = SensitivityProblem(ps, settings, bl, initial=periodic_start(args, cm, settings,
                                                                        info, prog))
     t_build = time.perf_counter() - t0
-    prog.stage("jacobian", f"jacobian: {ps.size} parameters, {args.mode} mode over "
-               f"{settings.fixed_periods} periods (one compilation, then one run) …")
-    res = prob.jacobian(mode=args.mode)
+    mode = prob.auto_mode() if args.mode == "auto" else args.mode
+    prog.stage("jacobian", f"jacobian: {ps.size} parameters × {len(prob.output_names)} "
+               f"outputs, {mode} mode over {settings.fixed_periods} periods (one "
+               "compilation, then one run) …")
+    res = prob.jacobian(mode=mode)
+    trunc = None
+    if args.check_truncation:
+        prog.stage("truncation", f"truncation: J v over {settings.fixed_periods} and "
+                   f"{settings.fixed_periods + 1} periods (two forward-mode runs) …")
+        trunc = prob.truncation()
     prog.end_stage()
     labels = cm.case.base_network.topology.labels
     lesion_info = [{"index": i, "type": les.kind, "vessel": labels[les.vessel],
                     "value": les.value} for i, les in enumerate(cm.case.lesions)]
+    how = "jax.jacrev, checkpointed reverse mode" if res.mode == "rev" else "jax.jacfwd"
     summary = dict(info)
     summary.update({
         "parameter_groups": list(args.params), "n_parameters": ps.size,
@@ -228,12 +240,13 @@ def run(args: argparse.Namespace) -> int:
         "mode": res.mode, "method": "exact derivative of the fixed-period discrete map "
         f"({settings.fixed_periods} periods from "
         f"{'the nominal periodic state' if args.start == 'periodic' else 'rest'}; "
-        f"{'jax.jacrev, checkpointed reverse mode' if res.mode == 'rev' else 'jax.jacfwd'}; "
+        f"{how}; "
         f"Newton solves: {settings.newton_gradient} derivative)",
         "ring_length": "moves with severity by the convention's rule (L_s = 0.25·s·L), "
         "also for rings whose length the lesion file gives (d/d severity includes "
         "the change of L_s)",
         "status": res.status, "last_sse_mmhg2": res.last_sse_mmhg2,
+        "truncation": trunc,
         "build_time_s": t_build, "jacobian_time_s": res.wall_time_s, "lesions": lesion_info,
     })  # fmt: skip
     with atomic_output_dir(args.out, command=NAME, overwrite=args.overwrite) as out:
@@ -247,6 +260,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"{ps.size} parameters × {len(res.output_names)} outputs, {res.mode} mode, "
               f"{settings.fixed_periods} periods, status {res.status}, "
               f"{res.wall_time_s:.1f} s; mPAP {res.values[0]:.3f} mmHg")
+        if trunc is not None:
+            print(f"  periodic-state truncation along θ ({trunc['periods']} vs "
+                  f"{trunc['periods'] + 1} periods): largest relative "
+                  f"{trunc['max_relative']:.2e}, mPAP {trunc['relative']['mpap']:.2e}")
         order = np.argsort(-np.abs(res.normalised[0]))[:5]
         for j in order:
             print(f"  d ln mPAP / d ln {ps.names[j]:<18} {res.normalised[0, j]: .4g}")
