@@ -134,7 +134,8 @@ def _hand_treated(cm, treat: set[int]):
     return with_lesion_values(hand, severity=sev, ring_length=ls, k_perm=kp)
 
 
-@pytest.mark.parametrize("treat", [{0, 1, 2}, pytest.param({1}, marks=pytest.mark.slow)])
+@pytest.mark.slow  # 23 s; CI runs it
+@pytest.mark.parametrize("treat", [{0, 1, 2}, {1}])
 def test_weights_one_match_hand_built_inputs(cm, plan, single, treat):
     w = jnp.asarray([1.0 if i in treat else 0.0 for i in range(4)])
     hand = _hand_treated(cm, treat)

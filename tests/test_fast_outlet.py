@@ -232,7 +232,7 @@ def _run(net, inflow, convention, **outlet):
 @pytest.mark.parametrize(
     ("convention", "tol_corrected", "tol_pure"),
     [pytest.param(COLEBANK2021, 1e-4, 0.05, marks=pytest.mark.slow),  # > 20 s; CI runs it
-     (CONSISTENT, 0.01, None)],
+     pytest.param(CONSISTENT, 0.01, None, marks=pytest.mark.slow)],  # 15 s; CI runs it
     ids=["colebank2021", "consistent"],
 )
 def test_fast_steady_state_matches_exact_small_network(convention, tol_corrected, tol_pure):

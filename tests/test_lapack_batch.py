@@ -74,10 +74,11 @@ def test_fit_residues_differentiates_through_the_mapped_qr():
         d, c = fit_residues(jnp.asarray(y0) * s, poles, n, n_real=2)
         return d + jnp.sum(jnp.abs(c) ** 2)
 
-    g = jax.grad(f)(1.3)
+    g = jax.jit(jax.grad(f))(1.3)
     h = 1e-6
-    assert g == pytest.approx((f(1.3 + h) - f(1.3 - h)) / (2 * h), rel=1e-6)
-    gv = jax.vmap(jax.grad(f))(jnp.asarray([1.3, 0.7]))
+    fj = jax.jit(f)
+    assert g == pytest.approx((fj(1.3 + h) - fj(1.3 - h)) / (2 * h), rel=1e-6)
+    gv = jax.jit(jax.vmap(jax.grad(f)))(jnp.asarray([1.3, 0.7]))
     assert float(gv[0]) == pytest.approx(float(g), rel=1e-12)
 
 
@@ -137,8 +138,10 @@ def test_solve_upper_equals_lapack_bit_for_bit_and_differentiates():
         return w @ _solve_upper(r[0] + s * jnp.triu(r[1]), b[0] * (1 + s))
 
     h = 1e-6
-    fd = (f(h) - f(-h)) / (2 * h)
-    assert float(jax.grad(f)(0.0)) == pytest.approx(float(fd), rel=1e-6)
-    assert float(jax.jvp(f, (0.0,), (1.0,))[1]) == pytest.approx(float(fd), rel=1e-6)
-    gv = jax.vmap(jax.grad(f))(jnp.asarray([0.0, 0.0]))
-    assert float(gv[1]) == pytest.approx(float(jax.grad(f)(0.0)), rel=1e-12)
+    fj, gj = jax.jit(f), jax.jit(jax.grad(f))
+    fd = (fj(h) - fj(-h)) / (2 * h)
+    assert float(gj(0.0)) == pytest.approx(float(fd), rel=1e-6)
+    tangent = jax.jit(lambda s: jax.jvp(f, (s,), (1.0,))[1])(0.0)
+    assert float(tangent) == pytest.approx(float(fd), rel=1e-6)
+    gv = jax.jit(jax.vmap(jax.grad(f)))(jnp.asarray([0.0, 0.0]))
+    assert float(gv[1]) == pytest.approx(float(gj(0.0)), rel=1e-12)

@@ -184,7 +184,7 @@ def test_zero_loss_junction_equals_plain_junction():
 # ------------------------------------------------------------------ in the network
 
 
-@pytest.mark.parametrize("junction", ["static", "total"])
+@pytest.mark.parametrize("junction", ["static", pytest.param("total", marks=pytest.mark.slow)])
 def test_zero_severity_is_the_plain_network(junction):
     """Rings at severity 0 (L_s = 0.25·0·L = 0) and a web of zero length reproduce the
     lesion-free network (the lesion junctions reduce to the plain ones). With static-

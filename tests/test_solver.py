@@ -370,6 +370,7 @@ def test_inflow_resample_spline_converges_and_keeps_samples():
 # ------------------------------------------------------------------ run-time status
 
 
+@pytest.mark.slow  # 12 s; CI runs test_solver.py's slow tests
 def test_courant_number_growing_during_the_run_is_flagged():
     """The Courant number rises with pressure and flow during a run; with the limit
     set between its value at rest (the pre-trace check) and the run's maximum the run

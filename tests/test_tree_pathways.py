@@ -111,6 +111,7 @@ def test_pathways_physics_and_batch():
             np.testing.assert_allclose(qa[k + 1] + p_out / zi[k + 1, 1], qa[k], rtol=1e-12)
 
 
+@pytest.mark.slow  # 11 s; CI runs it
 def test_pathways_gradient_vs_finite_differences():
     """d(mean pressure halfway along α)/d(Z_trm, q) by reverse mode vs central FD."""
 

@@ -103,6 +103,7 @@ def test_split_run_equals_unsplit_run(kind):
                                                               rel=1e-6)  # fmt: skip
 
 
+@pytest.mark.slow  # 14 s; CI runs it
 def test_continue_converged_run_and_warm_start_from_a_nearby_model():
     """(a) Converged cold run (tight tolerance) → warm run of the same model: the first
     period already passes the test, the second is reported; equal to 1e-8 mmHg
