@@ -111,6 +111,7 @@ def test_linear_vessel_matches_analytic_impedance():
     assert abs(z_num - z_exact) / abs(z_exact) < 5e-3, (z_num, z_exact)
 
 
+@pytest.mark.slow  # 9 s; CI runs test_solver.py's slow tests
 def test_junction_mass_conservation_every_step():
     """Parent outlet flow = Σ daughter inlet flows at every step, to 1e-10 relative."""
     model = small_model()
@@ -194,6 +195,7 @@ def test_periodic_convergence_rule_matches_fixed_periods():
 # ------------------------------------------------------------------ transformations
 
 
+@pytest.mark.slow  # 11 s (op-by-op eager run); CI runs test_solver.py's slow tests
 def test_jit_equals_eager():
     model = small_model()
     eager = simulate(model, settings=FAST)
