@@ -27,10 +27,13 @@
 # time scale, leaf impedance, convolution warm-up) rebuild them; the others reuse the
 # consistent model's outlet.
 #
-# **Size switch.** `CTE_JAX_EXAMPLE_SIZE=small` (the slow tests, ~4 min on 2 cores):
-# Δt = T/8192, two fixed periods (the differences are then those of the second period
-# from rest, not of the periodic state), the normotensive network with every item and
-# case a with the lesion item and the full conventions only. `full` (default): the
+# **Size switch.** `CTE_JAX_EXAMPLE_SIZE=small` (the slow tests, ~1 min on 2 cores):
+# a 15-vessel synthetic network (MPA → LPA/RPA → 4 → 8 terminals, three of notebook
+# 07's small-size lesions), Δt = T/8192, two fixed periods (the differences are then
+# those of the second period from rest, not of the periodic state), normotensive with
+# every item and case a with the lesion item and the full conventions only — every
+# code path of the full size on a network whose ~15 models compile in seconds (on the
+# built-in network they took 6 min). `full` (default): the
 # reference Δt = T/16384, the periodic convergence loop, every item on both scenarios,
 # and the analysis-only items simulated too (checking that the solution is unchanged):
 # an estimated 20–30 min on 2 cores. Figures go to `CTE_JAX_EXAMPLE_OUT` (default
@@ -55,7 +58,8 @@ from cte_jax.case_model import case_model, default_lesions
 from cte_jax.conventions import COLEBANK2021, CONSISTENT, Convention
 from cte_jax.default_case import default_network
 from cte_jax.inflow import parametric_inflow
-from cte_jax.scenarios import build_case
+from cte_jax.network import Network
+from cte_jax.scenarios import Lesion, build_case
 from cte_jax.solver import SolverSettings, Status, simulate
 from cte_jax.units import MMHG
 
@@ -147,7 +151,17 @@ LESION_ONLY = {"lesion_factors", "ring_shortening", "ring_length_rule", "lesion_
 # ## One run per (scenario, convention)
 
 # %%
-base, lesions, inflow = default_network(), default_lesions(), parametric_inflow()
+if SMALL:
+    d = [[1, 2], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12], [13, 14]] + [[]] * 8
+    # lengths off the reference's 1/8-cm grid, so that `grid_length` changes something
+    base = Network.build([4.05, 3.1, 2.95] + [3.0] * 4 + [2.55] * 8,
+                         [1.4, 1.0, 1.0] + [0.7] * 4 + [0.45] * 8, d, points_per_cm=2)
+    # (notebook 07's two more rings on the LPA and the RPA's right branch make the
+    # reference's ×103 lesion losses too severe here for the junction Newton)
+    lesions = (Lesion("ring", 3, 0.9), Lesion("web", 5, 0.009), Lesion("web", 14, 0.009))
+else:
+    base, lesions = default_network(), default_lesions()
+inflow = parametric_inflow()
 cases = {"normotensive": build_case(base, "normotensive", ()), "a": build_case(base, "a", lesions)}
 run = jax.jit(lambda m: simulate(m, settings=settings))
 

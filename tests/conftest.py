@@ -20,6 +20,16 @@ BOILEAU = SHARED / "data" / "boileau2015"
 REFERENCE = SHARED / "reference"
 
 
+def cli_cache_env(tmp_path: Path) -> dict[str, str]:
+    """Environment for commands started as subprocesses with the command line's own
+    persistent compilation cache on (as a user has it), in `tmp_path/xdg-cache`: a test
+    that runs the same command several times then compiles it once (a small `bpa`:
+    24 s cold, 10 s warm on 2 cores)."""
+    env = {k: v for k, v in os.environ.items() if k != "CTE_JAX_NO_COMPILE_CACHE"}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg-cache")
+    return env
+
+
 def require(path: Path) -> Path:
     """Skip the test (with the reason) when third-party data is not present."""
     if not path.exists():

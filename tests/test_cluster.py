@@ -254,8 +254,11 @@ def test_bpa_on_a_separately_started_scheduler_equals_in_process(tmp_path):
     and the worker is not pinned (only `local:N` pins)."""
     combos = tmp_path / "combos.csv"
     combos.write_text(COMBOS)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]),
-                                                        os.environ.get("PYTHONPATH", "")])}
+    # one compilation cache for every process: the worker loads the chunk program the
+    # in-process run compiled (the bits are the same either way)
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax-cache"),
+           "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]),
+                                          os.environ.get("PYTHONPATH", "")])}  # fmt: skip
     cmd = [sys.executable, "-c", _SMALL.format(tests=str(Path(__file__).parent)), *BPA_ARGS,
            "--combos", str(combos)]  # fmt: skip
     ref = tmp_path / "ref"

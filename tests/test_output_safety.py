@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import cli_cache_env
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -447,14 +448,18 @@ def test_bpa_sigint_at_random_points_resumes_to_the_same_csv(tmp_path):
         "entry(sys.argv[1:])\n"
     )
     cmd = [sys.executable, "-c", prog, *argv]
+    # the user's default: the compilation cache on (one cache for the seven runs, so
+    # only the first compiles; an interrupt may come while it is being written)
+    env = cli_cache_env(tmp_path)
     ref = tmp_path / "ref"
-    subprocess.run([*cmd, "--out", str(ref)], check=True, capture_output=True)
+    subprocess.run([*cmd, "--out", str(ref)], check=True, capture_output=True, env=env)
     expected = (ref / "bpa_results.csv").read_text()
+    assert any((tmp_path / "xdg-cache" / "cte-jax" / "jax").iterdir())
     rng = random.Random(20)
     for point in ("setup", "first chunk", "between chunks"):
         out = tmp_path / point.replace(" ", "_")
         proc = subprocess.Popen([*cmd, "--out", str(out)], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
+                                stderr=subprocess.PIPE, text=True, env=env)
         try:
             assert proc.stdout.readline().strip() == "ready"
             if point == "setup":
@@ -479,7 +484,8 @@ def test_bpa_sigint_at_random_points_resumes_to_the_same_csv(tmp_path):
                 "cte-jax bpa: interrupted; rerun the same command to resume",
                 f"cte-jax bpa: interrupted; {out} had already been written in full"), err
             assert "Traceback" not in err
-        rerun = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True)
+        rerun = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True,
+                               env=env)
         assert rerun.returncode == 0, rerun.stderr
         assert (out / "bpa_results.csv").read_text() == expected, point
         assert not [p for p in out.rglob("*") if ".tmp-" in p.name or ".old-" in p.name]
