@@ -91,6 +91,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_out_argument(p, help="write selection.json, trajectory.csv, candidates.csv, "
                      "selection.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
+                   help="split the CPU into N JAX devices and run independent evaluations "
+                   "(candidate batches, a swap round's gradients) one per device (default 0: "
+                   "one per core; 1: one after the other). Ignored on GPU/TPU")
     add_anderson_argument(p)
     add_quiet_argument(p)
 
@@ -152,6 +156,9 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"--exhaustive-results: no such file {args.exhaustive_results}")
     if args.objective.get("kl", 0.0) and args.network is not None:
         raise CommandError("kl in --objective needs lung tissue: only the built-in network has it")
+    from .bpa import _use_cpu_devices
+
+    _use_cpu_devices(args.cpu_devices)  # before the first JAX operation
     t0 = time.perf_counter()
     prog = Progress(NAME, quiet=args.quiet)
     prog.stage("setup", f"setup: case {args.scenario}, the treatment plan and the untreated "
@@ -179,6 +186,10 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     t_setup = time.perf_counter() - t0
     method = "scp" if args.method == "gradient" else args.method
+    import jax
+
+    devices = jax.devices()
+    n_devices = len(devices) if method != "exhaustive" else 1
     prog.stage("select", f"select: {method}, k = {args.k} of {n} lesions (the first "
                "evaluations compile) …")
     t_last = [time.perf_counter()]
@@ -195,7 +206,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         res = select_lesions(treatment_objective, args.k, n, method=method, args=oargs,
                              gradient_cost=args.gradient_cost,
-                             max_evaluations=args.max_evaluations, progress=report)
+                             max_evaluations=args.max_evaluations, progress=report,
+                             devices=devices if len(devices) > 1 else None)
     prog.end_stage()
     labels = cm.case.base_network.topology.labels
     chosen = [{"index": i, "type": cm.case.lesions[i].kind,
@@ -209,6 +221,7 @@ def run(args: argparse.Namespace) -> int:
         "n_gradient_evals": res.n_gradient_evals, "gradient_cost": res.gradient_cost,
         "simulation_equivalents": res.simulation_equivalents,
         "setup_simulations": 2, "n_combinations": total, "message": res.message,
+        "n_devices": n_devices,
         "selection_time_s": res.wall_time_s, "setup_time_s": t_setup,
         "relaxed_w": res.w_relaxed, "relaxed_objective": res.relaxed_objective,
     })  # fmt: skip

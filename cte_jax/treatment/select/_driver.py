@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -110,6 +110,7 @@ def select_lesions(
     batch: bool = True,
     solver: str | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    devices: Sequence[Any] | None = None,
 ) -> SelectionResult:
     """Choose k of n lesions minimising a differentiable objective.
 
@@ -156,6 +157,14 @@ def select_lesions(
         solver: cvxpy solver for the subproblems (default `cp.HIGHS`).
         progress: Host callback `f(n_evaluations, n_gradients, best_value)` after
             every objective evaluation or batch (for progress output; not traced).
+        devices: JAX devices to run independent evaluations on at once, one per
+            device (`shard_map`): the candidate batches, the k value-and-gradients
+            of a `"drop_add"` swap round, and the next `swap_tries` swaps of a round
+            (evaluated together, though the first improvement ends the round).
+            Default None (and a single device): one after the other, as before. On a
+            CPU split into one JAX device per core (`jax_num_cpu_devices`, as
+            `cte-jax select --cpu-devices` does) a single simulation uses one core,
+            so this is the way to use the others.
 
     Returns:
         A [`SelectionResult`][cte_jax.treatment.select.SelectionResult].
@@ -187,7 +196,7 @@ def select_lesions(
     if max_evaluations is not None and max_evaluations < 1:
         raise ValueError(f"max_evaluations must be >= 1, got {max_evaluations}")
     oracle = _Oracle(objective, n, args=args, batch=batch, max_evaluations=max_evaluations,
-                     progress=progress)
+                     progress=progress, devices=devices)
     candidates: list[Candidate] = []
     done = dict(method=method, gradient_cost=gradient_cost, max_evaluations=max_evaluations,
                 t0=t0)  # fmt: skip

@@ -4,13 +4,14 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array
 
 from ._common import _BudgetExhausted
@@ -37,8 +38,47 @@ def _call(objective: Callable, w: Array, args: Any) -> Array:
     return objective(w) if args is _NO_ARGS else objective(w, args)
 
 
+class _Sharded:
+    """The objective (or its value and gradient) over `width` devices at once: one
+    member per device (`shard_map`), the case data replicated once. A single
+    evaluation is padded with a copy (the other devices' idle time), so every call
+    uses one compiled program whatever the number of rows."""
+
+    def __init__(self, objective: Callable, args: Any, devices: Sequence[Any], grad: bool):
+        from ..search import _SHARD_MAP_KW, _shard_map
+
+        self.width = len(devices)
+        mesh = Mesh(np.array(list(devices)), ("member",))
+        self.rows = NamedSharding(mesh, PartitionSpec("member"))
+        dyn, static = eqx.partition(args, eqx.is_array)
+        self.dyn = jax.device_put(dyn, NamedSharding(mesh, PartitionSpec()))
+
+        def local(w, d):
+            a = eqx.combine(d, static)
+            f = (lambda v: jax.value_and_grad(lambda u: _call(objective, u, a))(v)) if grad \
+                else (lambda v: _call(objective, v, a))
+            return jax.vmap(f)(w)
+
+        self.fn = jax.jit(_shard_map(
+            local, mesh=mesh, in_specs=(PartitionSpec("member"), PartitionSpec()),
+            out_specs=PartitionSpec("member"), **_SHARD_MAP_KW))  # fmt: skip
+
+    def __call__(self, rows: np.ndarray) -> Any:
+        """Outputs for 1 … `width` rows (host arrays, the padding dropped)."""
+        m = len(rows)
+        block = np.concatenate([rows, np.repeat(rows[-1:], self.width - m, axis=0)])
+        out = self.fn(jax.device_put(block, self.rows), self.dyn)
+        return jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], out)
+
+
 class _Oracle:
-    """Counts and caches every evaluation of the objective."""
+    """Counts and caches every evaluation of the objective.
+
+    With `devices` (more than one), evaluations that are independent of each other
+    (a batch of candidate sets, the k value-and-gradients of a swap round) run
+    `len(devices)` at a time, one per device (a CPU split into one JAX device per core
+    runs one simulation per core; a single simulation uses one).
+    """
 
     def __init__(
         self,
@@ -49,6 +89,7 @@ class _Oracle:
         batch: bool,
         max_evaluations: int | None,
         progress: Callable[[int, int, float], None] | None = None,
+        devices: Sequence[Any] | None = None,
     ) -> None:
         self.n = n
         self.progress = progress
@@ -61,6 +102,18 @@ class _Oracle:
         self.truncated = False
         self._values: dict[bytes, float] = {}
         self._grads: dict[bytes, np.ndarray] = {}
+        self.devices = list(devices) if devices is not None and len(devices) > 1 else None
+        self._programs: dict[bool, _Sharded] = {}
+
+    @property
+    def width(self) -> int:
+        """Evaluations run at once (the number of devices; 1 without `devices`)."""
+        return len(self.devices) if self.devices else 1
+
+    def _sharded(self, grad: bool) -> _Sharded:
+        if grad not in self._programs:
+            self._programs[grad] = _Sharded(self.objective, self.args, self.devices, grad)
+        return self._programs[grad]
 
     @staticmethod
     def _key(w: np.ndarray) -> bytes:
@@ -94,9 +147,17 @@ class _Oracle:
         key = self._key(w)
         if key in self._grads:
             return self._values[key], self._grads[key]
+        if self.devices:
+            self.values_and_grads(np.asarray(w, dtype=np.float64)[None])
+            return self._values[key], self._grads[key]
         self._charge(1)
         self.n_grad += 1
         f, g = _jit_value_and_grad(self.objective, jnp.asarray(w, dtype=jnp.float64), self.args)
+        self._store_grad(key, f, g)
+        self._report()
+        return self._values[key], self._grads[key]
+
+    def _store_grad(self, key: bytes, f: Any, g: Any) -> None:
         f = float(f)
         g = np.asarray(g, dtype=np.float64)
         f = f if np.isfinite(f) else math.inf
@@ -105,8 +166,31 @@ class _Oracle:
             f = math.inf
         self._values[key] = f
         self._grads[key] = g
+
+    def values_and_grads(self, ws: np.ndarray) -> None:
+        """Value and gradient at every row not known yet (cached; read them with
+        `value_and_grad`), `width` rows at a time with `devices`, else one by one."""
+        ws = np.atleast_2d(np.asarray(ws, dtype=np.float64))
+        todo: dict[bytes, np.ndarray] = {}
+        for w in ws:
+            key = self._key(w)
+            if key not in self._grads:
+                todo.setdefault(key, w)
+        if not todo:
+            return
+        if not self.devices:
+            for w in todo.values():
+                self.value_and_grad(w)
+            return
+        self._charge(len(todo))
+        self.n_grad += len(todo)
+        keys, rows = list(todo), np.stack(list(todo.values()))
+        prog = self._sharded(True)
+        for i in range(0, len(rows), prog.width):
+            f, g = prog(rows[i : i + prog.width])
+            for key, fi, gi in zip(keys[i : i + prog.width], f, g):
+                self._store_grad(key, fi, gi)
         self._report()
-        return f, g
 
     def _report(self) -> None:
         """Host-side progress: evaluations so far, of which gradients, best value."""
@@ -132,7 +216,11 @@ class _Oracle:
             first = [idx[0] for idx in unique.values()]
             self._charge(len(first))
             batch = jnp.asarray(ws[first])
-            if self.batch:
+            if self.devices:
+                prog = self._sharded(False)
+                vals = np.concatenate([prog(ws[first[i : i + prog.width]])
+                                       for i in range(0, len(first), prog.width)])
+            elif self.batch:
                 vals = np.asarray(_jit_batch(self.objective, batch, self.args), dtype=np.float64)
             else:
                 vals = np.array([float(_jit_value(self.objective, b, self.args)) for b in batch])

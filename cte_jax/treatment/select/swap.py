@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from ._common import Candidate, indicator
 from ._oracle import _Oracle
 
@@ -33,20 +35,31 @@ def _swap_search(
         else:  # "drop_add": exact value and gradient with lesion i dropped
             if not oracle.afford(len(S) + 1):
                 break
+            # the k drops are independent: all at once (one per device with devices)
+            oracle.values_and_grads(
+                np.stack([indicator(tuple(x for x in S if x != i), n) for i in S]))
             for i in S:
                 R = tuple(x for x in S if x != i)
                 fR, gR = oracle.value_and_grad(indicator(R, n))
                 for j in outside:
                     moves.append((fR + gR[j], i, j))
         moves.sort(key=lambda m: m[0])
+        order = []  # the untried swaps in the order of their predicted value
+        for _pred, i, j in moves:
+            T = tuple(sorted((set(S) - {i}) | {j}))
+            if T not in tried and T not in order:
+                order.append(T)
         moved = False
         n_tried = 0
-        for _pred, i, j in moves:
+        for pos, T in enumerate(order):
             if n_tried >= swap_tries or not oracle.afford(1):
                 break
-            T = tuple(sorted((set(S) - {i}) | {j}))
-            if T in tried:
-                continue
+            if oracle.width > 1 and oracle.known(indicator(T, n)) is None:
+                # this swap and the next ones up to the tries left, one per device: the
+                # same wall time as this one alone
+                ahead = order[pos : pos + min(oracle.width, swap_tries - n_tried)]
+                ahead = ahead[: max(1, int(min(len(ahead), oracle.remaining())))]
+                oracle.values(np.stack([indicator(U, n) for U in ahead]))
             fT = float(oracle.values(indicator(T, n))[0])
             n_tried += 1
             tried.add(T)
