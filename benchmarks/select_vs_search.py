@@ -21,6 +21,7 @@ Prints the figures and the ratios against the goals (select ≤ 1/10 of the sear
 sensitivity ≤ 60 s) and, with `--json FILE`, writes them (never over an existing file).
 
     python benchmarks/select_vs_search.py [--shared DIR] [--subset 16] [--skip-sensitivity]
+        [--select-one-device]
 """
 
 from __future__ import annotations
@@ -75,6 +76,8 @@ def main() -> None:
                                                        str(HERE.parent.parent / "shared")))
     ap.add_argument("--subset", type=int, default=16, help="treatments of the timed search")
     ap.add_argument("--skip-select", action="store_true")
+    ap.add_argument("--select-one-device", action="store_true",
+                    help="also run select with --cpu-devices 1 (every evaluation in turn)")
     ap.add_argument("--skip-sensitivity", action="store_true")
     ap.add_argument("--select-args", default="", help="extra options for select")
     ap.add_argument("--json", metavar="FILE", help="write the figures here (not overwritten)")
@@ -133,6 +136,18 @@ def main() -> None:
                   f"rank {sub_rank} of the {len(by_lesions)} subset rows), "
                   f"{sel.get('simulation_equivalents')} simulation equivalents; "
                   f"select / search = {wall_sel / est:.3f} (goal ≤ 0.1)", flush=True)  # fmt: skip
+        if args.select_one_device and not args.skip_select:
+            # the one-device selection (before `--cpu-devices`): every evaluation in turn
+            wall_one, one = _run("select, one device", exe + [
+                "select", *net, "--k", "3", "--method", "gradient", "--json",
+                "--cpu-devices", "1", "--out", str(tmp / "sel1")], tmp / "select1.log")
+            chosen1 = tuple(sorted(int(i) for i in one["indices"]))
+            rec["select_one_device"] = {"wall_s": wall_one, "selected": list(chosen1),
+                                        "ratio_to_search": wall_one / est,
+                                        "devices_vs_one": wall_sel / wall_one}  # fmt: skip
+            print(f"select on one device: {wall_one:.1f} s, lesions {chosen1}; select / search "
+                  f"= {wall_one / est:.3f}; one device per core / one device = "
+                  f"{wall_sel / wall_one:.3f}", flush=True)  # fmt: skip
         if not args.skip_sensitivity:
             wall_sens, sens = _run("sensitivity", exe + ["sensitivity", *net, "--json",
                                                          "--out", str(tmp / "sens")],
