@@ -50,6 +50,30 @@ def compile_cache_dir() -> Path:
     return Path(base) / "cte-jax" / "jax"
 
 
+def tree_cache_dir() -> Path:
+    """Where the command line keeps the structured-tree cache
+    ([`cte_jax.setup_cache`][cte_jax.setup_cache]): `$XDG_CACHE_HOME/cte-jax/trees`,
+    beside the compilation cache."""
+    return compile_cache_dir().parent / "trees"
+
+
+def enable_tree_cache(disabled: bool = False) -> Path | None:
+    """Turn on the persistent structured-tree cache for this process; return its directory.
+
+    The outlets' impedances and pole fits of a case (the largest part of a command's
+    setup) are then read back by the next command that builds the same trees. Off
+    (None) under the same switches as the compilation cache (`disabled`,
+    `CTE_JAX_NO_COMPILE_CACHE`); a directory that cannot be written leaves it off with
+    one warning line.
+    """
+    from . import setup_cache
+
+    env = os.environ.get(NO_CACHE_ENV, "").strip()
+    if disabled or (env and env != "0"):
+        return setup_cache.set_tree_cache(None)
+    return setup_cache.set_tree_cache(tree_cache_dir())
+
+
 def enable_compile_cache(disabled: bool = False) -> Path | None:
     """Turn on JAX's persistent compilation cache for this process; return its directory.
 
@@ -108,8 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
         )
         m.add_arguments(p)
         p.add_argument("--no-compile-cache", action="store_true",
-                       help="do not read or write the persistent compilation cache "
-                       f"({compile_cache_dir()}; also: {NO_CACHE_ENV}=1)")
+                       help="do not read or write the persistent caches: compiled "
+                       f"programs ({compile_cache_dir()}) and structured-tree fits "
+                       f"({tree_cache_dir()}); also: {NO_CACHE_ENV}=1")
         p.set_defaults(_run=m.run)
     return parser
 
@@ -161,6 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     name = f"cte-jax {args.command}"
     _output.INSTALLED.clear()
     enable_compile_cache(disabled=args.no_compile_cache)
+    enable_tree_cache(disabled=args.no_compile_cache)
     with _cli_environment():
         try:
             code = int(args._run(args) or 0)

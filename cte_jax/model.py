@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from . import setup_cache
 from ._host import device_array
 from .conventions import CONSISTENT, Convention, get_convention
 from .inflow import Inflow
@@ -215,6 +216,37 @@ def _tree_groups(r_host: np.ndarray, params: Sequence[ArrayLike]) -> tuple[np.nd
     return first, np.asarray(inv).reshape(-1)
 
 
+_FIT_ENTRY = ("direct", "residues", "poles", "correction", "n_real", "margin")
+"""The arrays of a fast tree outlet's cache entry (per distinct tree)."""
+
+
+def _cache_key(kind, radii, params, first, n_t, *, poles, **static) -> str | None:
+    """The setup-cache entry of a tree outlet, or None (cache off, or a traced input)."""
+    if setup_cache.tree_cache_dir() is None:
+        return None
+    leaves = [*params, *([] if poles is None else [poles])]
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return None
+    groups = [np.broadcast_to(np.asarray(x, dtype=float), (n_t,))[first] for x in params]
+    if poles is not None:
+        poles = np.asarray(poles, dtype=complex)
+    static = {k: (float(v) if isinstance(v, float) else v) for k, v in static.items()}
+    return setup_cache.cache_key(f"tree-{kind}", radii=np.asarray(radii, dtype=float),
+                                 params=groups, poles=poles, **static)
+
+
+def _warn_not_passive(margin, first, term, network) -> None:
+    margin = np.asarray(margin)
+    if np.any(margin < 0):
+        i = int(first[int(np.argmin(margin))])
+        warnings.warn(
+            f"the pole–residue fit of the structured tree at terminal vessel "
+            f"{network.topology.labels[int(term[i])]} is not passive (min Re H / H(1) = "
+            f"{margin.min():.3f}); increase n_complex or use kind='exact'",
+            stacklevel=3,
+        )
+
+
 def tree_outlet(
     network: Network,
     *,
@@ -277,7 +309,7 @@ def tree_outlet(
             without `poles`.
     """
     from .outlets import TreeConvolution, TreePoles
-    from .poles import fit_admittance, fit_harmonics, passivity_margin
+    from .poles import PoleFit, fit_admittance, fit_harmonics, passivity_margin
     from .tree import (
         StructuredTree,
         admittance_kernel,
@@ -316,10 +348,28 @@ def tree_outlet(
         per_group(z_trm), alpha=alpha, beta=beta, r_min=r_min,
     )
     period = inflow.period
+    key = _cache_key(kind, r_host[first], (k1, k2, k3, z_trm), first, n_t, alpha=alpha,
+                     beta=beta, r_min=r_min, period=period, steps=steps_per_period, conv=conv,
+                     depth=depth, poles=poles, n_complex=n_complex, n_real=n_real,
+                     n_corrected=n_corrected)  # fmt: skip
+    hit = setup_cache.load(key) if key is not None else None
     if kind == "exact":
-        y = admittance_kernel(tree, steps_per_period, period, convention=conv, max_depth=depth)
+        if hit is not None and "y" in hit:
+            y = hit["y"]
+        else:
+            y = admittance_kernel(tree, steps_per_period, period, convention=conv, max_depth=depth)
+            if key is not None:
+                setup_cache.store(key, {"y": np.asarray(y)})
         return TreeConvolution(kernel=per_terminal(y), period=period,
                                warmup=conv.convolution_warmup)
+    if hit is not None and set(hit) >= set(_FIT_ENTRY):
+        fit = PoleFit(direct=device_array(hit["direct"]), residues=device_array(hit["residues"]),
+                      poles=device_array(hit["poles"]),
+                      correction=device_array(hit["correction"]), n_real=int(hit["n_real"]))
+        _warn_not_passive(hit["margin"], first, term, network)
+        fit = jax.tree_util.tree_map(per_terminal, fit)
+        return TreePoles.from_fit(fit, period=period, n_steps=steps_per_period,
+                                  warmup=conv.convolution_warmup)
     n_harm = steps_per_period // 2 + 1
     if poles is None:
         # The pole placement needs the whole spectrum (the causal part of the kernel).
@@ -340,14 +390,13 @@ def tree_outlet(
                          n_real=n_real, n_corrected=n_corrected)
     if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(fit)):
         margin = passivity_margin(fit)
-        if np.any(margin < 0):
-            i = int(first[int(np.argmin(margin))])
-            warnings.warn(
-                f"the pole–residue fit of the structured tree at terminal vessel "
-                f"{network.topology.labels[int(term[i])]} is not passive (min Re H / H(1) = "
-                f"{margin.min():.3f}); increase n_complex or use kind='exact'",
-                stacklevel=2,
-            )
+        _warn_not_passive(margin, first, term, network)
+        if key is not None:
+            setup_cache.store(key, {
+                "direct": np.asarray(fit.direct), "residues": np.asarray(fit.residues),
+                "poles": np.asarray(fit.poles), "correction": np.asarray(fit.correction),
+                "n_real": np.asarray(fit.n_real), "margin": np.asarray(margin),
+            })  # fmt: skip
     fit = jax.tree_util.tree_map(per_terminal, fit)
     return TreePoles.from_fit(fit, period=period, n_steps=steps_per_period,
                               warmup=conv.convolution_warmup)

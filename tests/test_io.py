@@ -356,6 +356,37 @@ def test_centerlines_and_lung_points(colebank_dir):
     assert np.all(ends >= pts.min(0) - 1) and np.all(ends <= pts.max(0) + 1)
 
 
+def test_csv_fast_parse_equals_the_checked_path(tmp_path, monkeypatch):
+    from cte_jax.io import colebank_csv
+
+    hdr = "vessel_0based,point_index,x_mm,y_mm,z_mm,r_mm\n"
+    p = tmp_path / "c.csv"
+    files = {
+        # contiguous vessels, an integral float index, spaces, a blank line: fast path
+        "plain": hdr + "1,0,1.5,2,3,0.5\n1,1.0,1e-3, 2 ,3,0.25\n\n0,0,4,5,6,1\n0,1,7,8,9,2\n",
+        # interleaved vessels are valid too (the checked path takes them)
+        "interleaved": hdr + "0,0,1,2,3,1\n1,0,4,5,6,1\n0,1,7,8,9,1\n1,1,1,1,1,1\n",
+    }
+    for name, text in files.items():
+        p.write_text(text)
+        took_fast = colebank_csv._centerlines_fast(p) is not None
+        assert took_fast == (name == "plain")
+        fast = read_centerlines(p)
+        with monkeypatch.context() as m:
+            m.setattr(colebank_csv, "_centerlines_fast", lambda path: None)
+            slow = read_centerlines(p)
+        assert list(fast) == list(slow)
+        for v in fast:
+            assert np.array_equal(fast[v][0], slow[v][0]) and np.array_equal(fast[v][1], slow[v][1])
+    q = tmp_path / "l.csv"
+    q.write_text("x_mm,y_mm,z_mm\n0.1,2.25,-3e2\n4, 5 ,6\n")
+    fast = read_lung_points(q)
+    with monkeypatch.context() as m:
+        m.setattr(colebank_csv, "_fast_numeric", lambda path, cols: None)
+        slow = read_lung_points(q)
+    assert fast.shape == (2, 3) and np.array_equal(fast, slow)
+
+
 def test_csv_malformed(tmp_path):
     p = tmp_path / "c.csv"
     p.write_text("vessel,point_index,x_mm,y_mm,z_mm,r_mm\n")

@@ -10,7 +10,9 @@ Both are returned in cm, the unit used everywhere inside cte_jax.
 from __future__ import annotations
 
 import csv
+import io
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +44,51 @@ def _table(path: Path, columns: tuple[str, ...]) -> list[tuple[list[str], int]]:
     return rows
 
 
+def _fast_numeric(path: Path, columns: tuple[str, ...]) -> np.ndarray | None:
+    """The table as a float array by numpy's C parser, or None to take the checked path.
+
+    Valid files (the common case) parse ~20× faster than row by row; anything the fast
+    parser does not accept as a clean, finite table (or that a reader's own checks
+    reject) goes through `_table`, which names the offending line.
+    """
+    text = read_text(path)
+    head, _, body = text.partition("\n")
+    if tuple(h.strip() for h in next(csv.reader([head]), [])) != columns:
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data": checked path
+            arr = np.loadtxt(io.StringIO(body), delimiter=",", dtype=np.float64, ndmin=2,
+                             comments=None)
+    except ValueError:
+        return None
+    if arr.shape[0] == 0 or arr.shape[1] != len(columns) or not np.all(np.isfinite(arr)):
+        return None
+    return arr
+
+
+def _centerlines_fast(p: Path) -> dict[int, tuple[np.ndarray, np.ndarray]] | None:
+    arr = _fast_numeric(p, CENTERLINE_COLUMNS)
+    if arr is None:
+        return None
+    v, k, r = arr[:, 0], arr[:, 1], arr[:, 5]
+    if np.any(v != np.floor(v)) or np.any(k != np.floor(k)) or np.any(v < 0) or np.any(r < 0):
+        return None
+    # rows of one vessel are contiguous and numbered 0, 1, 2, … (else: checked path)
+    start = np.r_[True, v[1:] != v[:-1]]
+    if np.any(k[start] != 0) or np.any(k[~start] != k[np.flatnonzero(~start) - 1] + 1):
+        return None
+    ids = v[start].astype(np.int64)
+    if np.unique(ids).size != ids.size:
+        return None
+    bounds = np.r_[np.flatnonzero(start), v.size]
+    if np.any(np.diff(bounds) < 2):
+        return None
+    out = {int(i): (arr[a:b, 2:5] * MM_TO_CM, arr[a:b, 5] * MM_TO_CM)
+           for i, a, b in zip(ids, bounds[:-1], bounds[1:])}
+    return dict(sorted(out.items()))
+
+
 def read_centerlines(path: str | os.PathLike) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Read `centerlines.csv`.
 
@@ -54,6 +101,9 @@ def read_centerlines(path: str | os.PathLike) -> dict[int, tuple[np.ndarray, np.
             single point.
     """
     p = Path(path)
+    fast = _centerlines_fast(p)
+    if fast is not None:
+        return fast
     data: dict[int, list[tuple[int, float, float, float, float]]] = {}
     for row, lineno in _table(p, CENTERLINE_COLUMNS):
         where = f"{p}:{lineno}"
@@ -86,6 +136,9 @@ def read_lung_points(path: str | os.PathLike) -> np.ndarray:
         ReaderError: for a wrong header or non-numeric / non-finite values.
     """
     p = Path(path)
+    fast = _fast_numeric(p, LUNG_COLUMNS)
+    if fast is not None:
+        return fast * MM_TO_CM
     rows = _table(p, LUNG_COLUMNS)
     return (
         np.asarray(

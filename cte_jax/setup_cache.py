@@ -1,0 +1,168 @@
+"""A persistent cache of the structured-tree outlets' setup (issue 21 item 7).
+
+Building a model's outlets is the largest part of every command's setup: the
+structured-tree impedance of each distinct tree at all K/2 + 1 harmonics (~3 s for
+the reference network's 18 trees, 8193 harmonics) and, for the fast outlet, the
+vector-fitting pole placement (~1.5 s). The result is a pure function of concrete
+numbers (root radii, k1, k2, k3, Z_trm, α, β, r_min, T, K, the convention, the fit's
+options) and of this code, so a run that builds the same trees again — the next
+`select`, `bpa`, `sensitivity` or `infer` on the same case — can read it back.
+
+Off unless a directory is set ([`set_tree_cache`][cte_jax.setup_cache.set_tree_cache]);
+the command line sets `$XDG_CACHE_HOME/cte-jax/trees` next to JAX's compilation
+cache and `--no-compile-cache` turns both off. Entries are keyed by a SHA-256 of the
+inputs (their exact bytes), of the source of the modules that compute them and of
+the numpy/JAX versions and the CPU, so an edit of the code or a different machine
+never reads a stale entry; values round-trip bit for bit (`.npz` of float64 and
+complex128). Writes go to a temporary file renamed into place (no half-written
+entry is ever read); an unreadable entry is recomputed and replaced; a directory
+that cannot be written leaves the cache off for the process with one warning.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import platform
+import sys
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_DIR: Path | None = None
+_WARNED = False
+
+# The modules whose code determines an entry's values (any edit changes every key).
+_SOURCES = ("tree.py", "poles.py", "conventions.py", "model.py", "setup_cache.py", "_host.py")
+
+
+def set_tree_cache(path: str | os.PathLike | None) -> Path | None:
+    """Use `path` for the structured-tree cache of this process (None: off).
+
+    Arguments:
+        path: A directory (created if missing) or None.
+
+    Returns:
+        The directory in use, or None when off (also when it cannot be created or
+        written: one warning line on stderr, and the outlets are computed as usual).
+    """
+    global _DIR
+    if path is None:
+        _DIR = None
+        return None
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as exc:
+        print(f"cte-jax: warning: tree cache off ({p} is not writable: {exc})", file=sys.stderr)
+        _DIR = None
+        return None
+    _DIR = p
+    return p
+
+
+def tree_cache_dir() -> Path | None:
+    """The structured-tree cache directory of this process, or None when off."""
+    return _DIR
+
+
+@functools.cache
+def _code_tag() -> bytes:
+    h = hashlib.sha256()
+    here = Path(__file__).resolve().parent
+    for name in _SOURCES:
+        h.update(name.encode())
+        h.update((here / name).read_bytes())
+    import jax
+
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith(("model name", "flags")):
+                    cpu += line
+                if line.strip() == "":
+                    break
+    except OSError:
+        pass
+    for part in (np.__version__, jax.__version__, platform.machine(), platform.system(), cpu):
+        h.update(str(part).encode())
+    return h.digest()
+
+
+def _feed(h: Any, x: Any) -> None:
+    if isinstance(x, np.ndarray):
+        h.update(f"nd{x.dtype.str}{x.shape}".encode())
+        h.update(np.ascontiguousarray(x).tobytes())
+    elif isinstance(x, (tuple, list)):
+        h.update(f"seq{len(x)}(".encode())
+        for y in x:
+            _feed(h, y)
+        h.update(b")")
+    elif isinstance(x, dict):
+        h.update(f"map{len(x)}(".encode())
+        for k in sorted(x):
+            h.update(repr(k).encode())
+            _feed(h, x[k])
+        h.update(b")")
+    elif isinstance(x, float):
+        h.update(b"f" + np.float64(x).tobytes())
+    elif x is None or isinstance(x, (bool, int, str)):
+        h.update(f"{type(x).__name__}:{x!r};".encode())
+    else:  # frozen dataclasses (conventions, tree depths): their repr lists every field
+        h.update(f"{type(x).__qualname__}:{x!r};".encode())
+
+
+def cache_key(kind: str, **parts: Any) -> str:
+    """The entry name for `parts` (numpy arrays by their bytes, the rest by value)."""
+    h = hashlib.sha256(_code_tag())
+    h.update(kind.encode())
+    _feed(h, parts)
+    return f"{kind}-{h.hexdigest()[:40]}"
+
+
+def load(key: str) -> dict[str, np.ndarray] | None:
+    """The arrays stored under `key`, or None (off, absent or unreadable)."""
+    if _DIR is None:
+        return None
+    path = _DIR / f"{key}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError):
+        return None  # a damaged entry: recomputed and replaced by `store`
+
+
+def store(key: str, arrays: dict[str, np.ndarray]) -> None:
+    """Write `arrays` under `key` (atomically; a failure only warns, once)."""
+    global _WARNED
+    if _DIR is None:
+        return
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{key}.", suffix=".npz.tmp", dir=_DIR)
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, _DIR / f"{key}.npz")
+        tmp = None
+    except OSError as exc:
+        if not _WARNED:
+            print(f"cte-jax: warning: could not write the tree cache ({exc})", file=sys.stderr)
+            _WARNED = True
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+
+
+__all__ = ["cache_key", "load", "set_tree_cache", "store", "tree_cache_dir"]
