@@ -5,16 +5,17 @@ imports are part of what a user waits for. Each case is run as a fresh process
 (`python -m cte_jax.cli …`, wall clock from start to exit):
 
 - `old`: the code of `--old-rev` (default 7790494, before this work), exported with
-  `git archive` into a temporary directory (no persistent compilation cache there);
-- `new cold`: this checkout with an empty persistent compilation cache
-  (`XDG_CACHE_HOME` pointed at a fresh temporary directory);
-- `new warm`: the same command again, reading that cache.
+  `git archive` into a temporary directory;
+- `cold`: each code with an empty cache directory (`XDG_CACHE_HOME` pointed at a fresh
+  temporary directory: the persistent compilation cache, and the structured-tree
+  cache where the code has one);
+- `warm`: the same command again, reading what its cold run left there.
 
 Cases that end early (`bpa`, `select`, `sensitivity`, `infer`: their setup stage
 only) are stopped with SIGTERM at the first progress line after the setup stage;
-their time is that line's timestamp. The three runs of a case are interleaved with
-the other cases' runs, so a change of machine load hits both codes alike; the
-figures printed are seconds and the ratios new/old of the same invocation.
+their time is that line's timestamp. The four runs of a case alternate between the
+codes (old cold, new cold, old warm, new warm), so a change of machine load hits both
+alike; the figures printed are seconds and the ratios new/old.
 
     python benchmarks/setup_time.py                      # every case
     python benchmarks/setup_time.py --cases ref,builtin  # some
@@ -54,7 +55,8 @@ def cases() -> dict[str, tuple[list[str], bool]]:
         "select": (["select", "--scenario", "d", "--k", "3", "--periods", "4"], True),
         "sensitivity": (["sensitivity", "--scenario", "d", "--periods", "6"], True),
         "infer": (["infer", "--scenario", "d", "--targets",
-                   str(ROOT / "examples" / "targets_case_d.json")], True),
+                   str(ROOT / "examples" / "targets_case_d.json"), "--params", "z_trm,k3_sa"],
+                  True),
     }
 
 
@@ -152,23 +154,32 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for name in chosen:
             argv_c, stop = table[name]
-            cache = Path(tempfile.mkdtemp(prefix="cte-bench-cache-"))
-            r_old = run_once(old, argv_c, stop, None, args.one_core)
-            r_cold = run_once(ROOT, argv_c, stop, cache, args.one_core)
-            r_warm = run_once(ROOT, argv_c, stop, cache, args.one_core)
-            shutil.rmtree(cache, ignore_errors=True)
-            rows.append((name, r_old, r_cold, r_warm))
+            # each code its own empty cache (XDG_CACHE_HOME), filled by its first run:
+            # an old code that has a persistent cache is timed cold and warm as well
+            caches = [Path(tempfile.mkdtemp(prefix="cte-bench-cache-")) for _ in range(2)]
+            try:
+                r_old = run_once(old, argv_c, stop, caches[0], args.one_core)
+                r_cold = run_once(ROOT, argv_c, stop, caches[1], args.one_core)
+                r_old_warm = run_once(old, argv_c, stop, caches[0], args.one_core)
+                r_warm = run_once(ROOT, argv_c, stop, caches[1], args.one_core)
+            except RuntimeError as exc:  # a case that fails is reported, the others run on
+                print(f"{name:12s} FAILED: {exc}", flush=True)
+                continue
+            finally:
+                for c in caches:
+                    shutil.rmtree(c, ignore_errors=True)
+            rows.append((name, r_old, r_old_warm, r_cold, r_warm))
             key = "setup_s" if stop else "wall_s"
             what = "setup stage" if stop else "whole command"
-            print(f"{name:12s} {what:13s} old {r_old[key]:6.1f} s | new cold {r_cold[key]:6.1f} s "
-                  f"({r_cold[key] / r_old[key]:.2f}×) | new warm {r_warm[key]:6.1f} s "
-                  f"({r_warm[key] / r_old[key]:.2f}×)", flush=True)
+            print(f"{name:12s} {what:13s} cold: old {r_old[key]:6.1f} s, new {r_cold[key]:6.1f} s "
+                  f"({r_cold[key] / r_old[key]:.2f}×) | warm: old {r_old_warm[key]:6.1f} s, new "
+                  f"{r_warm[key]:6.1f} s ({r_warm[key] / r_old_warm[key]:.2f}×)", flush=True)
     finally:
         shutil.rmtree(old, ignore_errors=True)
     print("\nstages (s): setup / compile / run as the command reports them; wall = to exit")
     print(f"{'case':12s} {'run':9s} {'wall':>6s} {'setup':>6s} {'compile':>7s} {'run':>6s}")
     for name, *rs in rows:
-        for label, r in zip(("old", "new cold", "new warm"), rs):
+        for label, r in zip(("old cold", "old warm", "new cold", "new warm"), rs):
             print(f"{name:12s} {label:9s} {fmt(r, 'wall_s')} {fmt(r, 'setup_s')}  "
                   f"{fmt(r, 'compile_s')} {fmt(r, 'run_s')}")
     print(f"\nmachine at the end: {machine()}")

@@ -74,6 +74,7 @@ from .solver import (  # noqa: E402
     Status,
     check_model,
     simulate,
+    simulate_stepwise,
 )
 from .tree import StructuredTree, admittance_kernel, root_impedance  # noqa: E402
 from .wall import StiffnessLaw  # noqa: E402
@@ -129,6 +130,7 @@ __all__ = [
     "scenario",
     "scenarios",
     "simulate",
+    "simulate_stepwise",
     "treatment",
     "tree",
     "tree_outlet",

@@ -1278,28 +1278,8 @@ def simulate(
             an `initial` state whose structure or shapes do not fit the model.
     """
     settings = settings or SolverSettings()
-    if _is_concrete(model):
-        check_model(model, settings)
-    lay = _layout(model.network.topology, *_lesion_sites(model))
-    period_fn, init, inlet_p, dt = _period_runner(model, settings, lay)
-    s_per = settings.samples_per_period
-    v = model.n_vessels
-    st0 = init()
-    prev0 = jnp.zeros(s_per)
-    # The first period that enters the convergence test (1-based): the second of a
-    # cold run, the first of a warm one (compared with the initial state's period).
-    k_first = 2
-    if initial is not None:
-        st0 = _warm_state(st0, initial, _layout_key(lay))
-        if jnp.shape(initial.p_inlet_mmhg) != (s_per,):
-            raise ValueError(
-                f"initial.p_inlet_mmhg has shape {jnp.shape(initial.p_inlet_mmhg)}, expected "
-                f"({s_per},) (samples_per_period of these settings)"
-            )
-        prev0 = jnp.asarray(initial.p_inlet_mmhg, dtype=float)
-        k_first = 1
+    lay, period_fn, inlet_p, st0, prev0, k_first = _prologue(model, settings, initial)
     step0 = st0.step
-    rec0 = (jnp.zeros((s_per, 3, v)),) * 3
     progress = settings.progress
 
     def report(k, sse):
@@ -1307,6 +1287,8 @@ def simulate(
             jax.debug.callback(lambda a, b: progress(int(a), float(b)), k, sse)
 
     if settings.fixed_periods is not None:
+        s_per = settings.samples_per_period
+        rec0 = (jnp.zeros((s_per, 3, model.n_vessels)),) * 3
 
         def body(carry, _):
             st, prev, _, k, _sse = carry
@@ -1321,67 +1303,211 @@ def simulate(
             body, carry0, None, length=settings.fixed_periods
         )
         converged = sse < settings.tol_mmhg2
-    else:
-        depth = settings.anderson
-        vec0, unravel = jax.flatten_util.ravel_pytree((_mixed_fields(st0), prev0))
+        return _solution(model, settings, lay, step0, st, pin, rec, periods, sse, converged)
+    carry0, cond, body = _convergence_loop(model, settings, period_fn, inlet_p, st0, prev0,
+                                           k_first, report)  # fmt: skip
+    carry = jax.lax.while_loop(cond, body, carry0)
+    return _loop_solution(model, settings, lay, inlet_p, step0, carry)
 
-        def mix(x, st, pin, k, hist, plain):
-            """Anderson step: (next state, its reference inlet pressure, history); `x`
-            is the flattened state the period started from."""
-            g_hist, f_hist, n_hist = hist
-            g = jax.flatten_util.ravel_pytree((_mixed_fields(st), pin))[0]
-            use = k >= k_first  # the reference `prev` is a real period from here on
-            g_hist = jnp.where(use, jnp.concatenate([g_hist[1:], g[None]]), g_hist)
-            f_hist = jnp.where(use, jnp.concatenate([f_hist[1:], (g - x)[None]]), f_hist)
-            n_hist = jnp.where(use, jnp.minimum(n_hist + 1, depth + 1), n_hist)
-            fields, p_ref = unravel(_anderson_mix(g_hist, f_hist, n_hist, s_per))
-            cand = eqx.tree_at(_mixed_fields, st, fields)
-            ok = (n_hist >= 2) & ~plain & (st.status == Status.OK)
-            ok = ok & jnp.all(jnp.isfinite(cand.a) & (cand.a > 0)) & jnp.all(jnp.isfinite(cand.q))
-            nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), cand, st)
-            return nxt, jnp.where(ok, p_ref, pin), (g_hist, f_hist, n_hist)
 
-        def cond(carry):
-            return ~carry[5]
+def simulate_stepwise(
+    model: Model,
+    *,
+    settings: SolverSettings | None = None,
+    initial: SolverState | None = None,
+    on_period: Callable[[int, float], None] | None = None,
+) -> Solution:
+    """`simulate`'s convergence loop driven from the host, one compiled period at a time.
 
-        def body(carry):
-            st_in, prev, _, k, _sse, _fin, triggered, conv, hist = carry
-            # flattened before the period, so that the period's buffers can be
-            # updated in place (nothing of `st_in` is live after it)
-            x = jax.flatten_util.ravel_pytree((_mixed_fields(st_in), prev))[0] if depth else None
-            st, rec = period_fn(st_in)
-            pin = inlet_p(rec)
-            k = k + 1
-            sse = jnp.where(k >= k_first, jnp.sum((pin - prev) ** 2), jnp.inf)
-            report(k, sse)
-            hit = (k >= k_first) & (sse < settings.tol_mmhg2)
-            failed = st.status != Status.OK
-            finished = triggered | failed
-            new_trig = triggered | hit | (k >= settings.max_periods)
-            conv = jnp.where(triggered, conv, hit)
-            ref = pin
-            if depth:  # the period after the test passes runs from the plain map
-                st, ref, hist = mix(x, st, pin, k, hist, new_trig)
-            return (st, ref, rec, k, sse, finished, new_trig, conv, hist)
+    The same periods, Anderson steps, convergence test and result as
+    [`simulate`][cte_jax.simulate] (the period program is the body of its
+    `lax.while_loop`), but the loop runs in Python: after each period the host reads
+    the change and calls `on_period(period, sse_mmhg2)`. No host callback is compiled
+    into any program, so JAX's persistent compilation cache can store them all (a
+    program with a callback is never stored) — the command line's `simulate` uses this
+    for its per-period progress lines. Not for use under `jit`/`vmap`/`grad` (use
+    `simulate`); `settings.progress` and `settings.fixed_periods` must be None.
 
-        n_hist_rows = depth + 1 if depth else 1
-        hist0 = (jnp.zeros((n_hist_rows, vec0.size)), jnp.zeros((n_hist_rows, vec0.size)),
-                 jnp.zeros((), jnp.int32))  # fmt: skip
-        if not depth:
-            hist0 = ()
-        carry0 = (
-            st0,
-            prev0,
-            rec0,
-            jnp.zeros((), jnp.int32),
-            jnp.asarray(jnp.inf),
-            jnp.asarray(False),
-            jnp.asarray(False),
-            jnp.asarray(False),
-            hist0,
-        )
-        st, ref, rec, periods, sse, _, _, converged, _ = jax.lax.while_loop(cond, body, carry0)
+    Arguments:
+        model: A concrete [`Model`][cte_jax.Model].
+        settings: Static settings (default as `simulate`).
+        initial: Warm start, as `simulate`.
+        on_period: Called after each period with its 1-based number and the change of
+            the root-inlet pressure against the previous period (mmHg², inf for the
+            first period of a cold run).
+
+    Returns:
+        A [`Solution`][cte_jax.Solution].
+
+    Raises:
+        ValueError: for a traced model, `settings.progress` or `fixed_periods` set, and
+            as `simulate`.
+    """
+    return compile_stepwise(model, settings=settings, initial=initial)(on_period)
+
+
+def compile_stepwise(
+    model: Model,
+    *,
+    settings: SolverSettings | None = None,
+    initial: SolverState | None = None,
+) -> Callable[[Callable[[int, float], None] | None], Solution]:
+    """Compile [`simulate_stepwise`][cte_jax.solver.simulate_stepwise]'s programs now
+    (or read them from the persistent cache); return `run(on_period) -> Solution`.
+
+    For a caller that reports compilation and run apart (the command line). Arguments
+    and errors as `simulate_stepwise`.
+    """
+    settings = settings or SolverSettings()
+    if settings.progress is not None or settings.fixed_periods is not None:
+        raise ValueError("simulate_stepwise runs the convergence loop: settings.progress and "
+                         "settings.fixed_periods must be None (pass on_period instead)")
+    if not _is_concrete(model):
+        raise ValueError("simulate_stepwise drives its loop from Python: call it with a "
+                         "concrete model (inside jit/vmap/grad use simulate)")
+    check_model(model, settings)
+    warm = initial is not None
+    start = _stepwise_start.lower(model, settings, initial).compile()
+    carry_info, step_info = start.out_info
+    period = _stepwise_period.lower(model, settings, warm, carry_info).compile()
+    finish = _stepwise_finish.lower(model, settings, step_info, carry_info).compile()
+
+    def run(on_period: Callable[[int, float], None] | None = None) -> Solution:
+        carry, step0 = start(model, initial)
+        while not bool(carry[5]):
+            carry = period(model, carry)
+            if on_period is not None:
+                on_period(int(carry[3]), float(carry[4]))
+        return finish(model, step0, carry)
+
+    return run
+
+
+def _stepwise_parts(model, settings, initial, warm):
+    lay, period_fn, inlet_p, st0, prev0, k_first = _prologue(model, settings, initial)
+    k_first = 1 if warm else 2
+    carry0, _cond, body = _convergence_loop(model, settings, period_fn, inlet_p, st0, prev0,
+                                            k_first, lambda k, sse: None)  # fmt: skip
+    return lay, inlet_p, st0, carry0, body
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _stepwise_start(model, settings, initial):
+    _lay, _inlet_p, st0, carry0, _body = _stepwise_parts(model, settings, initial,
+                                                         initial is not None)
+    return carry0, st0.step
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2), donate_argnums=(3,))
+def _stepwise_period(model, settings, warm, carry):
+    return _stepwise_parts(model, settings, None, warm)[4](carry)
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _stepwise_finish(model, settings, step0, carry):
+    lay, inlet_p, _st0, _carry0, _body = _stepwise_parts(model, settings, None, False)
+    return _loop_solution(model, settings, lay, inlet_p, step0, carry)
+
+
+def _prologue(model: Model, settings: SolverSettings, initial: SolverState | None):
+    """Trace-time set-up shared by `simulate` and `simulate_stepwise`:
+    (layout, period map, inlet pressure of a record, start state, reference inlet
+    pressure, first period that enters the convergence test)."""
+    if _is_concrete(model):
+        check_model(model, settings)
+    lay = _layout(model.network.topology, *_lesion_sites(model))
+    period_fn, init, inlet_p, _dt = _period_runner(model, settings, lay)
+    s_per = settings.samples_per_period
+    st0 = init()
+    prev0 = jnp.zeros(s_per)
+    # The first period that enters the convergence test (1-based): the second of a
+    # cold run, the first of a warm one (compared with the initial state's period).
+    k_first = 2
+    if initial is not None:
+        st0 = _warm_state(st0, initial, _layout_key(lay))
+        if jnp.shape(initial.p_inlet_mmhg) != (s_per,):
+            raise ValueError(
+                f"initial.p_inlet_mmhg has shape {jnp.shape(initial.p_inlet_mmhg)}, expected "
+                f"({s_per},) (samples_per_period of these settings)"
+            )
+        prev0 = jnp.asarray(initial.p_inlet_mmhg, dtype=float)
+        k_first = 1
+    return lay, period_fn, inlet_p, st0, prev0, k_first
+
+
+def _convergence_loop(model, settings, period_fn, inlet_p, st0, prev0, k_first, report):
+    """(carry0, cond, body) of the convergence loop: one period (and its Anderson
+    step) per `body`; `carry[5]` is the finished flag."""
+    s_per = settings.samples_per_period
+    depth = settings.anderson
+    vec0, unravel = jax.flatten_util.ravel_pytree((_mixed_fields(st0), prev0))
+
+    def mix(x, st, pin, k, hist, plain):
+        """Anderson step: (next state, its reference inlet pressure, history); `x`
+        is the flattened state the period started from."""
+        g_hist, f_hist, n_hist = hist
+        g = jax.flatten_util.ravel_pytree((_mixed_fields(st), pin))[0]
+        use = k >= k_first  # the reference `prev` is a real period from here on
+        g_hist = jnp.where(use, jnp.concatenate([g_hist[1:], g[None]]), g_hist)
+        f_hist = jnp.where(use, jnp.concatenate([f_hist[1:], (g - x)[None]]), f_hist)
+        n_hist = jnp.where(use, jnp.minimum(n_hist + 1, depth + 1), n_hist)
+        fields, p_ref = unravel(_anderson_mix(g_hist, f_hist, n_hist, s_per))
+        cand = eqx.tree_at(_mixed_fields, st, fields)
+        ok = (n_hist >= 2) & ~plain & (st.status == Status.OK)
+        ok = ok & jnp.all(jnp.isfinite(cand.a) & (cand.a > 0)) & jnp.all(jnp.isfinite(cand.q))
+        nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), cand, st)
+        return nxt, jnp.where(ok, p_ref, pin), (g_hist, f_hist, n_hist)
+
+    def cond(carry):
+        return ~carry[5]
+
+    def body(carry):
+        st_in, prev, _, k, _sse, _fin, triggered, conv, hist = carry
+        # flattened before the period, so that the period's buffers can be
+        # updated in place (nothing of `st_in` is live after it)
+        x = jax.flatten_util.ravel_pytree((_mixed_fields(st_in), prev))[0] if depth else None
+        st, rec = period_fn(st_in)
         pin = inlet_p(rec)
+        k = k + 1
+        sse = jnp.where(k >= k_first, jnp.sum((pin - prev) ** 2), jnp.inf)
+        report(k, sse)
+        hit = (k >= k_first) & (sse < settings.tol_mmhg2)
+        failed = st.status != Status.OK
+        finished = triggered | failed
+        new_trig = triggered | hit | (k >= settings.max_periods)
+        conv = jnp.where(triggered, conv, hit)
+        ref = pin
+        if depth:  # the period after the test passes runs from the plain map
+            st, ref, hist = mix(x, st, pin, k, hist, new_trig)
+        return (st, ref, rec, k, sse, finished, new_trig, conv, hist)
+
+    n_hist_rows = depth + 1 if depth else 1
+    hist0 = (jnp.zeros((n_hist_rows, vec0.size)), jnp.zeros((n_hist_rows, vec0.size)),
+             jnp.zeros((), jnp.int32))  # fmt: skip
+    if not depth:
+        hist0 = ()
+    carry0 = (
+        st0,
+        prev0,
+        (jnp.zeros((s_per, 3, model.n_vessels)),) * 3,
+        jnp.zeros((), jnp.int32),
+        jnp.asarray(jnp.inf),
+        jnp.asarray(False),
+        jnp.asarray(False),
+        jnp.asarray(False),
+        hist0,
+    )
+    return carry0, cond, body
+
+
+def _loop_solution(model, settings, lay, inlet_p, step0, carry) -> Solution:
+    st, _ref, rec, periods, sse, _, _, converged, _ = carry
+    return _solution(model, settings, lay, step0, st, inlet_p(rec), rec, periods, sse, converged)
+
+
+def _solution(model, settings, lay, step0, st, pin, rec, periods, sse, converged) -> Solution:
+    """The `Solution` of a run that ended in state `st` with the last period's record."""
+    s_per = settings.samples_per_period
     p, q, a = rec
     per = model.inflow.period
     periods0 = step0 // settings.steps_per_period
@@ -1432,4 +1558,6 @@ __all__ = [
     "check_model",
     "initial_wave_speed",
     "simulate",
+    "compile_stepwise",
+    "simulate_stepwise",
 ]

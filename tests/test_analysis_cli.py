@@ -380,14 +380,22 @@ def _failing_simulate(mp: pytest.MonkeyPatch, code: int = 2, step: int = 1234) -
     import cte_jax.solver as solver
 
     real = solver.simulate
+    real_stepwise = solver.compile_stepwise
 
-    def failing(model, *, settings=None, initial=None):
-        sol = real(model, settings=settings, initial=initial)
+    def fail(sol):
         return eqx.tree_at(lambda s: (s.status, s.stats.failed_step), sol,
                            (jnp.asarray(code, sol.status.dtype),
                             jnp.asarray(step, sol.stats.failed_step.dtype)))  # fmt: skip
 
+    def failing(model, *, settings=None, initial=None):
+        return fail(real(model, settings=settings, initial=initial))
+
+    def failing_stepwise(model, *, settings=None, initial=None):  # `simulate`'s own loop
+        run = real_stepwise(model, settings=settings, initial=initial)
+        return lambda on_period=None: fail(run(on_period))
+
     mp.setattr(solver, "simulate", failing)
+    mp.setattr(solver, "compile_stepwise", failing_stepwise)
 
 
 @pytest.fixture(scope="module")

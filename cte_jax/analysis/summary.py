@@ -48,11 +48,13 @@ computed from the baseline's terminal flows with the same assignment.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 from pathlib import Path
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -200,19 +202,20 @@ def reflection_at_midpoints(solution: Any, model: Any) -> np.ndarray:
     Returns:
         R per vessel (dimensionless).
     """
-    mid = LOCATIONS["mid"]
     offset = float(getattr(solution, "pressure_offset_mmhg", 0.0)) * MMHG
-    r = reflection_index(
-        jnp.asarray(solution.p)[:, mid],
-        jnp.asarray(solution.q)[:, mid],
-        jnp.asarray(solution.area)[:, mid],
-        model.network.area0,
-        model.ehr,
-        convention=model.convention,
-        rho=model.rho,
-        p_offset=offset,
-    )
+    r = _midpoint_reflection(
+        jnp.asarray(solution.p), jnp.asarray(solution.q), jnp.asarray(solution.area),
+        model.network.area0, model.ehr, model.rho, offset, convention=model.convention,
+    )  # fmt: skip
     return np.asarray(r, dtype=np.float64)
+
+
+@functools.partial(jax.jit, static_argnames=("convention",))
+def _midpoint_reflection(p, q, area, area0, ehr, rho, p_offset, *, convention):
+    # one compiled program (kept by the persistent cache) instead of ~50 eager ops
+    mid = LOCATIONS["mid"]
+    return reflection_index(p[:, mid], q[:, mid], area[:, mid], area0, ehr,
+                            convention=convention, rho=rho, p_offset=p_offset)
 
 
 def terminal_mean_flow(solution: Any, network: Any) -> np.ndarray:

@@ -221,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
     check_out_args(args)
     import jax
 
-    from ..solver import SolverSettings, Status, simulate
+    from ..solver import SolverSettings, Status, compile_stepwise
     from ..timestep import refined_steps
     from ..units import MMHG
 
@@ -246,20 +246,19 @@ def run(args: argparse.Namespace) -> int:
                    f"{steps} steps per period …")
         tol = SolverSettings().tol_mmhg2
         progress = prog.convergence(args.max_periods, tol)
-        # With --quiet no progress callback goes into the program: a program with a host
-        # callback is never stored in the persistent compilation cache.
+        # The loop runs on the host, one compiled period at a time: the progress lines
+        # need no callback inside a program, so every program goes into the persistent
+        # compilation cache (a program with a host callback is never stored).
         settings = SolverSettings(steps_per_period=steps, max_periods=args.max_periods,
-                                  progress=None if args.quiet else progress,
                                   anderson=anderson_depth(args, model.convention.name))
-        fn = jax.jit(lambda m, s=settings: simulate(m, settings=s))
         t0 = time.perf_counter()
-        compiled = fn.lower(model).compile()
+        run_periods = compile_stepwise(model, settings=settings)
         t_compile += time.perf_counter() - t0
         prog.stage("run", f"run: periods until the change per period is below {tol:.0e} "
                    f"mmHg² (cap --max-periods {args.max_periods}) …")
         t0 = time.perf_counter()
         try:
-            sol = jax.block_until_ready(compiled(model))
+            sol = jax.block_until_ready(run_periods(None if args.quiet else progress))
         finally:
             progress.close()
         t_run += time.perf_counter() - t0
@@ -376,12 +375,13 @@ def _mark_failed(summary: dict, sol, metrics: dict) -> str:
 
 
 def _figure(path, t, p, q, vessels):
-    import matplotlib
+    # A bare Figure with the Agg canvas: no pyplot (its import is ~0.5 s of the command)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    fig = Figure(figsize=(7, 6))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots(2, 1, sharex=True)
     for v, name in zip(vessels, ("MPA", "LPA", "RPA"), strict=False):
         ax[0].plot(t - t[0], p[:, 1, v], label=name)
         ax[1].plot(t - t[0], q[:, 1, v], label=name)
@@ -391,4 +391,3 @@ def _figure(path, t, p, q, vessels):
     ax[0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
