@@ -15,7 +15,8 @@ inputs (their exact bytes), of the source of the modules that compute them and o
 the numpy/JAX versions and the CPU, so an edit of the code or a different machine
 never reads a stale entry; values round-trip bit for bit (`.npz` of float64 and
 complex128). Writes go to a temporary file renamed into place (no half-written
-entry is ever read); an unreadable entry is recomputed and replaced; a directory
+entry is ever read); an unreadable entry is recomputed and replaced; the directory is
+kept under `MAX_BYTES` (least recently used entries removed first); a directory
 that cannot be written leaves the cache off for the process with one warning.
 """
 
@@ -27,6 +28,7 @@ import os
 import platform
 import sys
 import tempfile
+import time
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -35,22 +37,30 @@ import numpy as np
 
 _DIR: Path | None = None
 _WARNED = False
+MAX_BYTES = 256 * 2**20
+"""Default size bound of the cache directory: beyond it the least recently used
+entries are removed (a fast-outlet entry is ~20 kB, an exact-kernel one ~2.4 MB for
+the reference network's 18 trees at K = 16384)."""
+_MAX = MAX_BYTES
 
 # The modules whose code determines an entry's values (any edit changes every key).
 _SOURCES = ("tree.py", "poles.py", "conventions.py", "model.py", "setup_cache.py", "_host.py")
 
 
-def set_tree_cache(path: str | os.PathLike | None) -> Path | None:
+def set_tree_cache(path: str | os.PathLike | None, *, max_bytes: int = MAX_BYTES) -> Path | None:
     """Use `path` for the structured-tree cache of this process (None: off).
 
     Arguments:
         path: A directory (created if missing) or None.
+        max_bytes: Size bound of the directory's entries; a write beyond it removes the
+            least recently used entries (read or written) down to 3/4 of it.
 
     Returns:
         The directory in use, or None when off (also when it cannot be created or
         written: one warning line on stderr, and the outlets are computed as usual).
     """
-    global _DIR
+    global _DIR, _MAX
+    _MAX = int(max_bytes)
     if path is None:
         _DIR = None
         return None
@@ -134,11 +144,16 @@ def load(key: str) -> dict[str, np.ndarray] | None:
     path = _DIR / f"{key}.npz"
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            out = {k: z[k] for k in z.files}
     except FileNotFoundError:
         return None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError):
         return None  # a damaged entry: recomputed and replaced by `store`
+    try:
+        os.utime(path)  # recently used: the last to go when the directory is trimmed
+    except OSError:
+        pass
+    return out
 
 
 def store(key: str, arrays: dict[str, np.ndarray]) -> None:
@@ -153,6 +168,7 @@ def store(key: str, arrays: dict[str, np.ndarray]) -> None:
             np.savez(f, **arrays)
         os.replace(tmp, _DIR / f"{key}.npz")
         tmp = None
+        _trim(keep=f"{key}.npz")
     except OSError as exc:
         if not _WARNED:
             print(f"cte-jax: warning: could not write the tree cache ({exc})", file=sys.stderr)
@@ -163,6 +179,38 @@ def store(key: str, arrays: dict[str, np.ndarray]) -> None:
                 os.unlink(tmp)
             except OSError:
                 pass
+
+
+def _trim(keep: str) -> None:
+    """Remove the least recently used entries while the directory exceeds the bound."""
+    assert _DIR is not None
+    now = time.time()
+    for f in _DIR.glob(".*.npz.tmp"):  # left by a process killed while writing
+        try:
+            if now - f.stat().st_mtime > 3600:
+                f.unlink()
+        except OSError:
+            pass
+    entries = []
+    for f in _DIR.glob("*.npz"):
+        try:
+            st = f.stat()
+        except OSError:
+            continue  # removed by another process meanwhile
+        entries.append((st.st_mtime, st.st_size, f))
+    total = sum(e[1] for e in entries)
+    if total <= _MAX:
+        return
+    for _mtime, size, f in sorted(entries, key=lambda e: e[0]):
+        if total <= 0.75 * _MAX:
+            break
+        if f.name == keep:
+            continue
+        try:
+            f.unlink()
+            total -= size
+        except OSError:
+            pass
 
 
 __all__ = ["cache_key", "load", "set_tree_cache", "store", "tree_cache_dir"]

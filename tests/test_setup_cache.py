@@ -135,3 +135,34 @@ def test_command_line_switches(monkeypatch, tmp_path):
         assert setup_cache.tree_cache_dir() == tmp_path / "cte-jax" / "trees"
     finally:
         setup_cache.set_tree_cache(None)
+
+
+def test_the_directory_is_bounded_least_recently_used_first(tmp_path):
+    import os
+    import time
+
+    d = setup_cache.set_tree_cache(tmp_path / "trees", max_bytes=400_000)
+    try:
+        blob = {"x": np.zeros(10_000)}  # ~80 kB per entry
+        t0 = time.time() - 100
+        for i in range(4):
+            setup_cache.store(f"e{i}", blob)
+            os.utime(d / f"e{i}.npz", (t0 + i, t0 + i))  # written in this order
+        assert setup_cache.load("e0") is not None  # read: now the most recent
+        for i in range(4, 7):
+            setup_cache.store(f"e{i}", blob)
+            os.utime(d / f"e{i}.npz", (t0 + 10 + i, t0 + 10 + i))
+        left = sorted(f.stem for f in d.glob("*.npz"))
+        total = sum(f.stat().st_size for f in d.glob("*.npz"))
+        assert total <= 400_000 and "e6" in left and "e0" in left, left
+        assert "e1" not in left and "e2" not in left, left  # the oldest unread went first
+        # a temporary file of a writer killed long ago is swept, a fresh one is not
+        stale, fresh = d / ".e9.abc.npz.tmp", d / ".e8.def.npz.tmp"
+        stale.write_bytes(b"x")
+        fresh.write_bytes(b"x")
+        os.utime(stale, (t0 - 7200, t0 - 7200))
+        for i in range(7, 10):
+            setup_cache.store(f"e{i}", blob)
+        assert not stale.exists() and fresh.exists()
+    finally:
+        setup_cache.set_tree_cache(None)
