@@ -66,6 +66,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from . import setup_cache
 from ._host import release_host_memory
 from .analysis.perfusion import (
     TissueAssignment,
@@ -641,7 +642,17 @@ class SensitivityProblem:
             return y, (y, sol.status, sol.periods, sol.stats.last_sse_mmhg2)
 
         program = (jax.jacrev if mode == "rev" else jax.jacfwd)(f, has_aux=True)
-        compiled = eqx.filter_jit(program).lower(th).compile()
+        # Tracing this program (the vmapped JVP/VJP of the nested scans) takes ~8 s on
+        # the reference network; with the command line's cache on, a repeat run reads
+        # the traced program back (the compilation itself is JAX's persistent cache).
+        exported = setup_cache.exported_program(
+            f"jacobian-{mode}", program, (th,),
+            (self.parameters, self.settings, self.baseline, self.initial),
+        )
+        if exported is not None:
+            compiled = jax.jit(exported.call).lower(th).compile()
+        else:
+            compiled = eqx.filter_jit(program).lower(th).compile()
         # The compiler's freed heap would otherwise stay resident under the run's tape.
         release_host_memory()
         J, (y, status, periods, sse) = jax.block_until_ready(compiled(th))

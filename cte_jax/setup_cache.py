@@ -8,6 +8,10 @@ numbers (root radii, k1, k2, k3, Z_trm, α, β, r_min, T, K, the convention, the
 options) and of this code, so a run that builds the same trees again — the next
 `select`, `bpa`, `sensitivity` or `infer` on the same case — can read it back.
 
+The same directory holds traced programs whose tracing is a large part of a run
+([`exported_program`][cte_jax.setup_cache.exported_program]: `sensitivity`'s Jacobian),
+keyed by the exact content of what they close over.
+
 Off unless a directory is set ([`set_tree_cache`][cte_jax.setup_cache.set_tree_cache]);
 the command line sets `$XDG_CACHE_HOME/cte-jax/trees` next to JAX's compilation
 cache and `--no-compile-cache` turns both off. Entries are keyed by a SHA-256 of the
@@ -22,6 +26,8 @@ that cannot be written leaves the cache off for the process with one warning.
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import functools
 import hashlib
 import os
@@ -129,6 +135,109 @@ def _feed(h: Any, x: Any) -> None:
         h.update(f"{type(x).__qualname__}:{x!r};".encode())
 
 
+class Unfingerprintable(TypeError):
+    """A value whose content cannot be hashed exactly (a function, an open object)."""
+
+
+def _fingerprint(h: Any, x: Any) -> None:
+    """Feed the full content of `x` into `h`: arrays by their bytes, dataclasses (and
+    `equinox.Module`s) field by field, containers element by element; anything else
+    that is not a plain scalar or string raises `Unfingerprintable`."""
+    if isinstance(x, enum.Enum):
+        h.update(f"enum:{type(x).__qualname__}.{x.name};".encode())
+    elif x is None or isinstance(x, (bool, int, float, str, complex, np.generic)):
+        h.update(f"{type(x).__name__}:{x!r};".encode())
+    elif isinstance(x, np.ndarray) or (hasattr(x, "__array__") and hasattr(x, "dtype")
+                                       and hasattr(x, "shape")):
+        a = np.asarray(x)
+        if a.dtype == object:
+            raise Unfingerprintable("an object array")
+        h.update(f"nd{a.dtype.str}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    elif isinstance(x, (tuple, list)):
+        h.update(f"{type(x).__name__}{len(x)}(".encode())
+        for y in x:
+            _fingerprint(h, y)
+        h.update(b")")
+    elif isinstance(x, dict):
+        h.update(f"dict{len(x)}(".encode())
+        for k in sorted(x, key=repr):
+            h.update(repr(k).encode())
+            _fingerprint(h, x[k])
+        h.update(b")")
+    elif dataclasses.is_dataclass(x) and not isinstance(x, type):
+        h.update(f"dc:{type(x).__module__}.{type(x).__qualname__}(".encode())
+        for f in dataclasses.fields(x):
+            h.update(f.name.encode())
+            _fingerprint(h, getattr(x, f.name))
+        h.update(b")")
+    else:
+        raise Unfingerprintable(f"cannot fingerprint a {type(x).__qualname__}")
+
+
+@functools.cache
+def _package_tag() -> bytes:
+    """Every source file of the package, the JAX/jaxlib versions, x64 and the CPU."""
+    import jax
+    import jaxlib
+
+    h = hashlib.sha256(_code_tag())
+    root = Path(__file__).resolve().parent
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    h.update(f"{jaxlib.__version__};{jax.config.jax_enable_x64};{jax.device_count()}".encode())
+    return h.digest()
+
+
+def exported_program(name: str, fn: Any, args: tuple, content: Any) -> Any | None:
+    """`jax.export` of `jax.jit(fn)` at `args`' shapes, read from the cache when present.
+
+    For programs whose tracing (not compiling: that is JAX's persistent cache) is a
+    large part of a run, e.g. the forward-mode Jacobian through the solver (~8 s). The
+    entry is keyed by `content` — everything `fn` closes over, fingerprinted exactly
+    (arrays by bytes, dataclasses field by field) — the argument shapes and dtypes,
+    every source file of the package, the JAX/jaxlib versions and the CPU.
+
+    Returns:
+        The `jax.export.Exported`, or None when the cache is off, `content` holds
+        something that cannot be fingerprinted, or export serialization is unavailable
+        (the caller then traces as usual).
+    """
+    if _DIR is None:
+        return None
+    try:
+        import flatbuffers  # noqa: F401 - what jax.export's serialization needs
+        from jax import export
+
+        h = hashlib.sha256(_package_tag())
+        h.update(name.encode())
+        _fingerprint(h, content)
+        for a in _leaves(args):
+            h.update(f"{np.dtype(a.dtype).str}{tuple(a.shape)};".encode())
+        key = f"program-{name}-{h.hexdigest()[:40]}"
+    except (Unfingerprintable, ImportError):
+        return None
+    hit = load(key)
+    if hit is not None and "blob" in hit:
+        try:
+            return export.deserialize(bytearray(hit["blob"].tobytes()))
+        except Exception:  # noqa: BLE001 - a damaged entry: export again and replace it
+            pass
+    import jax
+
+    specs = tuple(jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype) for a in args)
+    exp = export.export(jax.jit(fn))(*specs)
+    store(key, {"blob": np.frombuffer(bytes(exp.serialize()), dtype=np.uint8)})
+    return exp
+
+
+def _leaves(x: Any) -> list:
+    import jax
+
+    return jax.tree_util.tree_leaves(x)
+
+
 def cache_key(kind: str, **parts: Any) -> str:
     """The entry name for `parts` (numpy arrays by their bytes, the rest by value)."""
     h = hashlib.sha256(_code_tag())
@@ -213,4 +322,12 @@ def _trim(keep: str) -> None:
             pass
 
 
-__all__ = ["cache_key", "load", "set_tree_cache", "store", "tree_cache_dir"]
+__all__ = [
+    "Unfingerprintable",
+    "cache_key",
+    "exported_program",
+    "load",
+    "set_tree_cache",
+    "store",
+    "tree_cache_dir",
+]

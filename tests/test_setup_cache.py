@@ -166,3 +166,60 @@ def test_the_directory_is_bounded_least_recently_used_first(tmp_path):
         assert not stale.exists() and fresh.exists()
     finally:
         setup_cache.set_tree_cache(None)
+
+
+# --- the traced-program cache (jax.export) ------------------------------------------
+
+
+def test_fingerprint_is_exact_and_refuses_opaque_values():
+    import hashlib
+
+    import equinox as eqx
+
+    def fp(x):
+        h = hashlib.sha256()
+        setup_cache._fingerprint(h, x)
+        return h.hexdigest()
+
+    class M(eqx.Module):
+        a: jax.Array
+        tag: str = eqx.field(static=True)
+
+    base = M(jnp.arange(3.0), "x")
+    assert fp(base) == fp(M(jnp.arange(3.0), "x"))
+    assert fp(base) != fp(M(jnp.arange(3.0).at[2].set(2.0 + 1e-15), "x"))  # one ulp-ish
+    assert fp(base) != fp(M(jnp.arange(3.0), "y"))  # a static field
+    assert fp(base) != fp(M(jnp.arange(3.0, dtype=jnp.float32), "x"))  # the dtype
+    assert fp((1, 2.0)) != fp([1, 2.0]) and fp(1) != fp(1.0)
+    with pytest.raises(setup_cache.Unfingerprintable):
+        fp({"f": lambda t: t})
+    assert setup_cache.exported_program("x", lambda t: t, (jnp.ones(2),), lambda: 0) is None
+
+
+@pytest.mark.slow  # five compilations of a forward-mode Jacobian (~70 s); in CI's slow command
+def test_sensitivity_jacobian_reads_its_traced_program_back(cache, monkeypatch):
+    from test_sensitivity import FAST, lesion_model
+
+    from cte_jax import sensitivity as S
+
+    model = lesion_model()
+    ps = S.parameter_set(model, ("severity", "k_perm"))
+    setup_cache.set_tree_cache(None)
+    plain = S.SensitivityProblem(ps, FAST).jacobian(mode="fwd")
+    setup_cache.set_tree_cache(cache)
+    first = S.SensitivityProblem(ps, FAST).jacobian(mode="fwd")
+    (entry,) = cache.glob("program-jacobian-fwd-*.npz")
+    with monkeypatch.context() as m:  # a hit neither traces nor exports
+        def boom(*a, **k):
+            raise AssertionError("exported again although the program is cached")
+
+        m.setattr(jax.export, "export", boom)
+        second = S.SensitivityProblem(ps, FAST).jacobian(mode="fwd")
+    for r in (first, second):
+        assert np.array_equal(r.jacobian, plain.jacobian) and np.array_equal(r.values, plain.values)
+    # another point of the same problem is the same program; other settings are not
+    S.SensitivityProblem(ps, FAST).jacobian(ps.theta0 * 1.1, mode="fwd")
+    assert len(list(cache.glob("program-*.npz"))) == 1
+    S.SensitivityProblem(ps, FAST.replace(samples_per_period=16)).jacobian(mode="fwd")
+    assert len(list(cache.glob("program-*.npz"))) == 2
+    assert entry.exists()
