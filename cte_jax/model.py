@@ -231,8 +231,11 @@ def _cache_key(kind, radii, params, first, n_t, *, poles, **static) -> str | Non
     if poles is not None:
         poles = np.asarray(poles, dtype=complex)
     static = {k: (float(v) if isinstance(v, float) else v) for k, v in static.items()}
-    return setup_cache.cache_key(f"tree-{kind}", radii=np.asarray(radii, dtype=float),
-                                 params=groups, poles=poles, **static)
+    try:
+        return setup_cache.cache_key(f"tree-{kind}", radii=np.asarray(radii, dtype=float),
+                                     params=groups, poles=poles, **static)
+    except setup_cache.Unfingerprintable:
+        return None
 
 
 def _warn_not_passive(margin, first, term, network) -> None:

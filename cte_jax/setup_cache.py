@@ -112,29 +112,6 @@ def _code_tag() -> bytes:
     return h.digest()
 
 
-def _feed(h: Any, x: Any) -> None:
-    if isinstance(x, np.ndarray):
-        h.update(f"nd{x.dtype.str}{x.shape}".encode())
-        h.update(np.ascontiguousarray(x).tobytes())
-    elif isinstance(x, (tuple, list)):
-        h.update(f"seq{len(x)}(".encode())
-        for y in x:
-            _feed(h, y)
-        h.update(b")")
-    elif isinstance(x, dict):
-        h.update(f"map{len(x)}(".encode())
-        for k in sorted(x):
-            h.update(repr(k).encode())
-            _feed(h, x[k])
-        h.update(b")")
-    elif isinstance(x, float):
-        h.update(b"f" + np.float64(x).tobytes())
-    elif x is None or isinstance(x, (bool, int, str)):
-        h.update(f"{type(x).__name__}:{x!r};".encode())
-    else:  # frozen dataclasses (conventions, tree depths): their repr lists every field
-        h.update(f"{type(x).__qualname__}:{x!r};".encode())
-
-
 class Unfingerprintable(TypeError):
     """A value whose content cannot be hashed exactly (a function, an open object)."""
 
@@ -239,10 +216,14 @@ def _leaves(x: Any) -> list:
 
 
 def cache_key(kind: str, **parts: Any) -> str:
-    """The entry name for `parts` (numpy arrays by their bytes, the rest by value)."""
+    """The entry name for `parts` (arrays by their bytes, the rest by value).
+
+    Raises:
+        Unfingerprintable: for a part whose content cannot be hashed exactly.
+    """
     h = hashlib.sha256(_code_tag())
     h.update(kind.encode())
-    _feed(h, parts)
+    _fingerprint(h, parts)
     return f"{kind}-{h.hexdigest()[:40]}"
 
 
